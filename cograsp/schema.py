@@ -240,6 +240,27 @@ def register(kind: FileKind) -> None:
     KINDS[kind.kind] = kind
 
 
+def file_kind(name: str) -> FileKind:
+    """The declaration of file kind ``name``. Kinds that later stages register at import
+    (picks, shards...) are loaded on first use, so a reader never depends on which stage
+    modules its command happened to import.
+
+    Raises
+    ------
+    SchemaError
+        ``name`` is no kind of any stage.
+    """
+    if name not in KINDS:
+        from cograsp.stages import load_stages  # lazily: the stages import this module
+
+        load_stages()
+    if name not in KINDS:
+        from cograsp.errors import SchemaError
+
+        raise SchemaError(f"unknown file kind {name!r} (known: {', '.join(sorted(KINDS))})")
+    return KINDS[name]
+
+
 def markdown(kinds: dict[str, FileKind] | None = None) -> str:
     """``docs/schema.md``, generated from the declarations above (or the given ``kinds``)."""
     kinds = KINDS if kinds is None else kinds

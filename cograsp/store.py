@@ -21,7 +21,7 @@ import numpy as np
 
 from cograsp import __version__
 from cograsp.errors import SchemaError
-from cograsp.schema import KINDS, SCHEMA, SCHEMA_MAJOR, FileKind
+from cograsp.schema import SCHEMA, SCHEMA_MAJOR, FileKind, file_kind
 
 COMPRESSION = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
 _COMPRESS_MIN_BYTES = 64 * 1024
@@ -80,11 +80,11 @@ def write_file(path: Path, kind: str, arrays: Mapping[str, np.ndarray], *, stage
                provenance_json: str | None = None) -> str:
     """Write one schema-checked HDF5 file atomically; returns its sha256.
 
-    arrays : dataset path -> array, exactly the datasets of ``KINDS[kind]``
+    arrays : dataset path -> array, exactly the datasets of ``file_kind(kind)``
     attrs : kind-specific root attributes (str, numbers; dicts/lists are stored as JSON)
     """
     path = Path(path)
-    fk = KINDS[kind]
+    fk = file_kind(kind)
     problems = _check_shapes(fk, arrays, str(path))
     if problems:
         raise SchemaError("refusing to write: " + "; ".join(problems))
@@ -156,9 +156,10 @@ def validate_file(path: Path) -> list[str]:
     problems = [f"{path}: missing root attribute {a}" for a in ("schema", "kind", "stage", "config", "seed", "object_id")
                 if a not in attrs]
     kind = attrs.get("kind")
-    if kind not in KINDS:
+    try:
+        fk = file_kind(str(kind))
+    except SchemaError:
         return problems + [f"{path}: unknown file kind {kind!r}"]
-    fk = KINDS[kind]
     problems += _check_shapes(fk, arrays, str(path))
     problems += [f"{path}: missing attribute {a}" for a in fk.attrs if a not in attrs]
     problems += _index_checks(path, kind, arrays, attrs)
