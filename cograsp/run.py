@@ -20,7 +20,7 @@ from typing import Any
 
 from cograsp.config import Config, from_toml_text, to_toml
 from cograsp.errors import DataError
-from cograsp.schema import KINDS, SCHEMA
+from cograsp.schema import SCHEMA, file_kind
 from cograsp.store import sha256_file
 
 MANIFEST_VERSION = 1
@@ -88,7 +88,7 @@ class RunFolder:
         return self.root / "objects" / object_id
 
     def rel_path(self, unit: str, kind: str) -> str:
-        fk = KINDS[kind]
+        fk = file_kind(kind)
         folder = "scenes" if kind == "scene" else "objects"
         return f"{folder}/{unit}/{fk.filename}"
 
@@ -99,8 +99,19 @@ class RunFolder:
     def reports(self) -> Path:
         return self.root / "reports"
 
+    def create(self) -> None:
+        """Make the folder (and its parents) if missing."""
+        self._check_not_a_file()
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    def _check_not_a_file(self) -> None:
+        if self.root.exists() and not self.root.is_dir():
+            raise DataError(f"{self.root}: is a file, not a run folder; pass --run a folder "
+                            "(created if missing)")
+
     # -- config --------------------------------------------------------------------------
     def load_config(self) -> Config | None:
+        self._check_not_a_file()
         if not self.config_path.is_file():
             return None
         return from_toml_text(self.config_path.read_text(), str(self.config_path))

@@ -193,7 +193,7 @@ def run_stages(run: RunFolder, names: list[str], object_ids: list[str], cfg: Con
     """Run ``names`` (and what they need upstream) on ``object_ids``; ``force`` recomputes the
     named stages (not their upstream). Failures are recorded and summarised, never raised."""
     reporter = reporter or SilentReporter()
-    run.root.mkdir(parents=True, exist_ok=True)
+    run.create()
     for path in run.remove_stale_temporaries():
         log.info("removed %s, left by an interrupted run", path)
     run.save_config(cfg)
