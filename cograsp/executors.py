@@ -41,11 +41,15 @@ class Outcome:
 ORPHAN_POLL_S = 1.0  # how often a pool worker checks that the command that started it lives
 
 
-def _pin_threads() -> None:
-    """Initializer of every pool worker: BLAS at one thread, and exit when orphaned."""
+def _pin_threads(parent: int) -> None:
+    """Initializer of every pool worker: BLAS at one thread, and exit when orphaned.
+
+    parent : pid of the command that started the pool, passed in rather than read here: a
+        spawned worker runs this only after its imports, and a command killed before then
+        has already made ``os.getppid()`` the reaper's pid."""
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = "1"
-    _exit_when_orphaned(os.getppid())
+    _exit_when_orphaned(parent)
 
 
 def _exit_when_orphaned(parent: int) -> None:
@@ -53,6 +57,9 @@ def _exit_when_orphaned(parent: int) -> None:
     its unit and wait forever; it exits within ORPHAN_POLL_S instead. Files are written
     atomically, so stopping mid-unit leaves only a temporary that the next run removes."""
     import threading
+
+    if os.getppid() != parent:  # orphaned before this worker got here
+        os._exit(1)
 
     def watch() -> None:
         while True:
@@ -124,7 +131,7 @@ class ProcessExecutor:
         if self._pool is None:
             ctx = multiprocessing.get_context("spawn")
             self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx,
-                                             initializer=_pin_threads)
+                                             initializer=_pin_threads, initargs=(os.getpid(),))
         return self._pool
 
     def map(self, fn: Callable[[Any], Any], items: Iterable[Any], fail_fast: bool = False) -> Iterator[Outcome]:

@@ -15,6 +15,8 @@ import shutil
 import subprocess
 import sys
 import textwrap
+import time
+from pathlib import Path
 
 import pytest
 import toy_stages  # noqa: F401 - registers the toy file kinds
@@ -88,30 +90,46 @@ def _running(pid: int) -> bool:
         return False
 
 
-@pytest.mark.timeout(120)
-def test_pool_workers_exit_when_their_command_is_killed():
-    """SIGKILL the command mid-unit: its workers exit within a few seconds instead of living
-    on (finishing units nobody records, then waiting forever)."""
-    import signal
-    import time
+def mark_and_sleep(path: str) -> None:
+    """A unit that says it started (a marker file), then outlasts any test."""
+    Path(path).touch()
+    time.sleep(60)
 
-    script = textwrap.dedent("""
-        import threading, time
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("when", ["starting", "in_unit"])
+def test_pool_workers_exit_when_their_command_is_killed(tmp_path, when):
+    """SIGKILL the command while its spawned workers still import ("starting": they used to
+    read the reaper's pid as their parent and live on) or mid-unit: the workers exit instead of
+    living on (finishing units nobody records, then waiting forever). Every wait is for an
+    event (workers listed, markers written, workers gone), with generous deadlines for a
+    loaded machine."""
+    import signal
+
+    script = textwrap.dedent(f"""
+        import sys, threading, time
+        sys.path.insert(0, {str(Path(__file__).parent)!r})
+        from test_faults import mark_and_sleep
         from cograsp.executors import ProcessExecutor
-        it = ProcessExecutor(2).map(time.sleep, [60, 60])
+        marks = [{str(tmp_path / "a")!r}, {str(tmp_path / "b")!r}]
+        it = ProcessExecutor(2).map(mark_and_sleep, marks)
         threading.Thread(target=lambda: next(it), daemon=True).start()
         time.sleep(120)
     """)
     parent = subprocess.Popen([sys.executable, "-c", script])
+    workers: list[int] = []
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 90
         while len(workers := _children(parent.pid)) < 2 and time.monotonic() < deadline:
-            time.sleep(0.2)
+            time.sleep(0.05)
         assert len(workers) == 2
-        time.sleep(0.5)  # both are inside their unit now
+        if when == "in_unit":
+            while not all((tmp_path / m).exists() for m in "ab") and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert all((tmp_path / m).exists() for m in "ab"), "units never started"
         parent.send_signal(signal.SIGKILL)
         parent.wait()
-        deadline = time.monotonic() + 15
+        deadline = time.monotonic() + 60
         while any(map(_running, workers)) and time.monotonic() < deadline:
             time.sleep(0.2)
         alive = [w for w in workers if _running(w)]
@@ -119,6 +137,9 @@ def test_pool_workers_exit_when_their_command_is_killed():
     finally:
         if parent.poll() is None:
             parent.kill()
+        for w in workers:  # a failed run leaves no sleeper behind
+            if _running(w):
+                os.kill(w, signal.SIGKILL)
 
 
 @pytest.mark.timeout(300)
