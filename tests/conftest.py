@@ -10,16 +10,37 @@ import pytest
 YCB = Path(__file__).resolve().parents[2] / "shared" / "ycb"
 
 
+# the user's own settings that would change what the tests see: their catalogue (imported
+# objects, the hand asset) and their MANO model (a tests' hand is the open asset)
+USER_ENV = ("COGRASP_HOME", "COGRASP_MANO_MODEL")
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _private_catalog(tmp_path_factory):
-    """Never touch the user's catalogue: every test session gets its own COGRASP_HOME."""
-    old = os.environ.get("COGRASP_HOME")
+    """Never touch the user's catalogue or MANO file: every test session gets its own
+    COGRASP_HOME and no COGRASP_MANO_MODEL, whatever the shell running pytest exports."""
+    saved = {k: os.environ.get(k) for k in USER_ENV}
+    os.environ.pop("COGRASP_MANO_MODEL", None)
     os.environ["COGRASP_HOME"] = str(tmp_path_factory.mktemp("cograsp_home"))
     yield Path(os.environ["COGRASP_HOME"])
-    if old is None:
-        os.environ.pop("COGRASP_HOME", None)
-    else:
-        os.environ["COGRASP_HOME"] = old
+    _restore(saved)
+
+
+@pytest.fixture(autouse=True)
+def _no_env_leaks_between_tests():
+    """A CLI test's --catalog or --mano-model sets these for spawned workers; the next test
+    gets the session's values back."""
+    saved = {k: os.environ.get(k) for k in USER_ENV}
+    yield
+    _restore(saved)
+
+
+def _restore(saved: dict[str, str | None]) -> None:
+    for key, value in saved.items():
+        if value is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = value
 
 
 @pytest.fixture(scope="session")
