@@ -1,11 +1,20 @@
-"""Errors the library raises. The CLI maps every ``CograspError`` to exit code 1 and prints
-its message on one line; anything else is a bug and keeps its traceback."""
+"""Errors the library raises. The CLI maps every ``CograspError`` to its ``exit_code`` (1;
+130 for an interruption) and prints its message; anything else is a bug and keeps its
+traceback."""
 
 from __future__ import annotations
 
 
 class CograspError(Exception):
     """A known failure caused by input, configuration or data; its message is for the user."""
+
+    exit_code = 1
+
+
+class Interrupted(CograspError):
+    """The user stopped the work (Ctrl-C); what was finished is kept."""
+
+    exit_code = 130  # 128 + SIGINT, what shells report for Ctrl-C
 
 
 class MeshError(CograspError):

@@ -19,6 +19,13 @@ split by object, train, checkpoints out (what ``cograsp train`` calls).
   epoch's order from ``seed + epoch`` (:class:`~torch.utils.data.DistributedSampler`'s rule, or
   the balanced sampler's). Nothing reads torch's global generator, so the same seed gives the
   same weights after N steps on CPU, and a resumed run continues the very same sequence.
+* **Numbering**: the API's ``epoch`` fields (history, checkpoint dict, :class:`TrainEvent`,
+  ``best_epoch``) are 0-based indices; everything a person reads (log lines, file names,
+  curves, the CLI) numbers epochs from 1, so ``epoch-0001.pt`` holds index 0.
+* **Ctrl-C** (SIGINT, single process): training stops after the batch in flight; the epoch it
+  interrupted is dropped, so ``last.pt`` stays the last complete epoch and a resume repeats the
+  same sequence as an uninterrupted run. :class:`TrainingInterrupted` says where it stopped. A
+  second Ctrl-C stops at once. Under DDP (torchrun) the default handler stays.
 * **Checkpoints**: after every epoch ``out_dir/checkpoints/epoch-XXXX.pt`` and ``last.pt``
   (and ``best.pt``, the epoch of highest validation AUROC, F1 where AUROC is undefined): a
   dict ``{"format", "model", "optim", "epoch", "settings", "metrics"}`` of state dicts and
@@ -39,9 +46,13 @@ split by object, train, checkpoints out (what ``cograsp train`` calls).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import logging
 import math
 import os
+import signal
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, fields
@@ -52,8 +63,10 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
-from cograsp.errors import ConfigError, DataError
+from cograsp.errors import ConfigError, DataError, Interrupted
 from cograsp.training.pointnet import NetSettings, PruningNet
+
+log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "cograsp-pruning/1"
 INPUT_KEYS = ("gripper_points", "hand_points", "object_points")
@@ -132,7 +145,7 @@ class TrainEvent:
     epoch's validation (``kind="epoch"``, with ``metrics``)."""
 
     kind: str  # "step" | "epoch"
-    epoch: int  # 0-based
+    epoch: int  # 0-based index (shown as epoch + 1)
     step: int  # global step count after this step (1-based)
     steps_per_epoch: int
     loss: float  # this step's training loss (this process), or the epoch's mean
@@ -140,6 +153,48 @@ class TrainEvent:
 
 
 ProgressFn = Callable[[TrainEvent], None]
+
+
+class TrainingInterrupted(Interrupted):
+    """Ctrl-C stopped training after a batch; ``last`` (or None: no epoch finished) is the
+    checkpoint of ``epochs_done`` complete epochs to resume from."""
+
+    def __init__(self, out_dir: Path, epochs_done: int, last: Path | None):
+        self.out_dir, self.epochs_done, self.last = out_dir, epochs_done, last
+        if last is None:
+            kept = "no epoch had finished, so there is nothing to resume; start it again"
+        else:
+            kept = f"{last} holds {epochs_done} complete epoch(s); the interrupted one is dropped"
+        super().__init__(f"training interrupted: {kept}")
+
+
+def epochs_done(last: Path | str) -> int:
+    """Complete epochs in a ``last.pt`` checkpoint (0 when there is none)."""
+    return int(load_checkpoint(last)["epoch"]) + 1 if Path(last).is_file() else 0
+
+
+@contextlib.contextmanager
+def _stop_on_sigint(enabled: bool) -> Iterator[Callable[[], bool]]:
+    """Yield ``stop()``: True once SIGINT arrived. The first SIGINT only sets the flag (the
+    loop stops at the next batch); a second raises KeyboardInterrupt as usual. Outside the
+    main thread, or when not ``enabled``, signals keep their handlers and stop() stays False."""
+    flag = {"stop": False}
+    if not enabled or threading.current_thread() is not threading.main_thread():
+        yield lambda: False
+        return
+    before = signal.getsignal(signal.SIGINT)
+
+    def handler(signum: int, frame: Any) -> None:
+        if flag["stop"]:
+            raise KeyboardInterrupt
+        flag["stop"] = True
+        log.warning("Ctrl-C: stopping after this batch (press again to stop at once)")
+
+    signal.signal(signal.SIGINT, handler)
+    try:
+        yield lambda: flag["stop"]
+    finally:
+        signal.signal(signal.SIGINT, before)
 
 
 @dataclass(frozen=True)
@@ -437,6 +492,7 @@ def train(
     last_path = ckpt_dir / "last.pt"
     dev = resolve_device(device, int(os.environ.get("LOCAL_RANK", "0")))
     dd = _setup_distributed(dev)
+    signals = contextlib.ExitStack()  # the Ctrl-C handler, restored however training ends
     try:
         labels = dataset_labels(train_set)
         n_pos = float(labels.sum())
@@ -482,12 +538,16 @@ def train(
                             num_workers=cfg.num_workers, collate_fn=collate_pairs)  # fmt: skip
         steps_per_epoch = len(loader)
         step = sum(int(h["steps"]) for h in history)
+        stop = signals.enter_context(_stop_on_sigint(not dd.enabled))
         for epoch in range(start_epoch, cfg.epochs):
             t0 = time.perf_counter()
             sampler.set_epoch(epoch)
             net.train()
             losses = []
             for batch in loader:
+                if stop():
+                    done = len(history)
+                    raise TrainingInterrupted(out_dir, done, last_path if done else None)
                 inputs = [batch[k].to(dev) for k in INPUT_KEYS]
                 y = batch["label"].to(dev)
                 loss = loss_fn(net(*inputs), y)
@@ -521,7 +581,7 @@ def train(
                     "settings": cfg.as_dict(),
                     "metrics": {"history": history},
                 }
-                _atomic_save(ckpt, ckpt_dir / f"epoch-{epoch:04d}.pt")
+                _atomic_save(ckpt, ckpt_dir / f"epoch-{epoch + 1:04d}.pt")  # numbered from 1, as logged
                 _atomic_save(ckpt, last_path)
                 best = _best_epoch(history)
                 if best == epoch:
@@ -548,6 +608,7 @@ def train(
             steps=step,
         )
     finally:
+        signals.close()
         if dd.owns_group:
             import torch.distributed as dist
 
