@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 import logging
 import os
+import shlex
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -16,12 +17,13 @@ from typing import Annotated, Any, TypeVar
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from cograsp import __version__
 from cograsp.config import PRESETS, Config, build_config
-from cograsp.errors import CograspError, DataError
+from cograsp.errors import CograspError, DataError, Interrupted
 from cograsp.run import RunFolder
 
 # piped or captured output gets 120 columns rather than rich's default 80, so tables stay readable
@@ -49,16 +51,33 @@ _state = {"quiet": False, "verbose": False}
 F = TypeVar("F", bound=Callable[..., Any])
 
 
+def command_line(*extra: str) -> str:
+    """The command being run, as a user would type it again (plus ``extra`` arguments)."""
+    args = sys.argv[1:]
+    return shlex.join(["cograsp", *args, *(a for a in extra if a not in args)])
+
+
 def handle_errors(fn: F) -> F:
-    """Map known errors to one line on stderr and exit code 1."""
+    """Map known errors to one line on stderr and their exit code (1, or 130 when interrupted);
+    Ctrl-C says what was kept and how to resume."""
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return fn(*args, **kwargs)
         except CograspError as exc:
-            console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
-            raise typer.Exit(1) from None
+            # escaped: messages name config sections as [label], which rich would eat as markup
+            label = "[bold yellow]stopped:[/]" if isinstance(exc, Interrupted) else "[bold red]error:[/]"
+            console.print(f"{label} {escape(str(exc))}", highlight=False, soft_wrap=True)
+            raise typer.Exit(exc.exit_code) from None
+        except KeyboardInterrupt:
+            # files are written atomically and recorded as each unit finishes: all of that stays
+            run = kwargs.get("run") or kwargs.get("out_dir")
+            kept = (f"every file finished so far is kept and recorded in {Path(run) / 'manifest.json'}; "
+                    if run is not None else "")
+            console.print(f"[bold yellow]interrupted:[/] {escape(kept)}the same command resumes "
+                          f"where it stopped:\n  {escape(command_line())}", highlight=False, soft_wrap=True)
+            raise typer.Exit(Interrupted.exit_code) from None
 
     return wrapper  # type: ignore[return-value]
 
@@ -185,7 +204,7 @@ def _run_and_report(run: Path, stages: list[str], selector: str | None, cfg: Con
         out.print(table)
     if failed:
         for key, msg in sorted(failed.items()):
-            console.print(f"[red]failed[/] {key}: {msg}", highlight=False, soft_wrap=True)
+            console.print(f"[red]failed[/] {escape(key)}: {escape(msg)}", highlight=False, soft_wrap=True)
         raise CograspError(f"{len(failed)} unit(s) failed; the rest finished and are recorded in "
                            f"{folder.manifest_path}; fix the cause and rerun the same command")
 
@@ -355,14 +374,27 @@ def _run_objects(folder: RunFolder, selector: str | None, kind: str) -> list[str
     return folder.select_units(kind, selector)
 
 
-def _objects_in_run(run: Path, objects: str | None, kind: str) -> str | None:
+def _objects_in_run(run: Path, objects: str | None, kind: str, first: str) -> str:
     """``--objects`` of a command that works on finished data (select, check): without it, the
-    objects of the run that have ``kind`` files, not the config's default set (which would
-    compute every upstream stage for objects the run was never made for)."""
+    objects of the run that have ``kind`` files, never the config's default set (which would
+    compute every upstream stage for objects the run was never made for); none is an error
+    that names ``first``, the command to run before."""
     if objects is not None:
         return objects
     have = RunFolder(run).units(kind)
-    return ",".join(have) if have else None
+    if not have:
+        raise CograspError(f"{run}: no object has a {kind} file yet; run `{first} --run {run}` "
+                           "first, or name the objects with --objects")
+    return ",".join(have)
+
+
+def _run_checkpoint(run: Path, given: Path | None) -> Path:
+    """``--checkpoint``, else the run's own training: ``<run>/training/checkpoints/best.pt``."""
+    ckpt = given if given is not None else run / "training" / "checkpoints" / "best.pt"
+    if not ckpt.is_file():
+        hint = "" if given is not None else f"; train first (`cograsp train --run {run}`) or pass --checkpoint"
+        raise CograspError(f"{ckpt}: checkpoint not found{hint}")
+    return ckpt
 
 
 @export_app.command("mcap")
@@ -444,20 +476,29 @@ def train(
                                                          "max_pairs": max_pairs, "labels": labels}})
     RunFolder(run).save_config(cfg)
     out_dir = out_dir or run / "training"
-    with _progress() as progress:
-        result = train_run([run, *(data or [])], out_dir, cfg, objects=objects.split(",") if objects else None,
-                           device=device, resume=resume, progress=_train_progress(progress))
+    from cograsp.training.train import TrainingInterrupted
+
+    try:
+        with _progress() as progress:
+            result = train_run([run, *(data or [])], out_dir, cfg, objects=objects.split(",") if objects else None,
+                               device=device, resume=resume, progress=_train_progress(progress))
+    except TrainingInterrupted as exc:
+        again = command_line("--resume") if exc.last is not None else command_line()
+        raise Interrupted(f"{exc}; continue with:\n  {again}") from None
     last = result.history[-1] if result.history else {}
     if not _state["quiet"]:
         shown = ", ".join(f"{k.removeprefix('val_')} {v:.3f}" for k, v in last.items()
                           if k.startswith("val_") and isinstance(v, float))
-        out.print(f"best checkpoint {result.best_checkpoint} (epoch {result.best_epoch}); {shown}", highlight=False)
+        # epochs are numbered from 1 wherever a person reads them (log lines, file names, curves)
+        out.print(f"best checkpoint {result.best_checkpoint} (epoch {result.best_epoch + 1}); {shown}", highlight=False)
 
 
 @app.command()
 @handle_errors
 def select(
-    run: RunOpt, checkpoint: Annotated[Path, typer.Option("--checkpoint", help="pruning-net checkpoint (.pt)")],
+    run: RunOpt,
+    checkpoint: Annotated[Path | None, typer.Option(
+        "--checkpoint", help="pruning-net checkpoint (.pt); default: <run>/training/checkpoints/best.pt")] = None,
     objects: ObjectsOpt = None, preset: PresetOpt = None, config: ConfigOpt = None, set_: SetOpt = None,
     force: ForceOpt = False, executor: ExecutorOpt = None, workers: WorkersOpt = None,
     fail_fast: FailFastOpt = False, seed: SeedOpt = None,
@@ -469,10 +510,9 @@ def select(
     top P robot grasps g_f (objects/<id>/selection.h5). Default objects: those of the run
     with robot grasps."""
     _use_catalog(catalog)
-    if not checkpoint.is_file():
-        raise CograspError(f"{checkpoint}: checkpoint not found")
+    checkpoint = _run_checkpoint(run, checkpoint)
     explicit = {"select": {"checkpoint": str(checkpoint.resolve()), "top": top, "aggregate": aggregate}}
-    objects = _objects_in_run(run, objects, "robot")
+    objects = _objects_in_run(run, objects, "robot", "cograsp robot-grasps")
     _stage_command(["select"], run, objects, preset, config, set_, force, executor, workers,
                    fail_fast, seed, explicit)
 
@@ -503,9 +543,7 @@ def evaluate(
 
     folder = RunFolder(run)
     cfg = _config(run, None, None, None, {})
-    ckpt = checkpoint or run / "training" / "checkpoints" / "best.pt"
-    if not ckpt.is_file():
-        raise CograspError(f"{ckpt}: checkpoint not found; run `cograsp train --run {run}` first")
+    ckpt = _run_checkpoint(run, checkpoint)
     ids = [t.strip() for t in objects.split(",")] if objects else None
     md, _, _ = evaluate_run(folder, ckpt, cfg, objects=ids, n_hands=hands)
     if not _state["quiet"]:
@@ -548,9 +586,17 @@ def check(
     if gui:
         _watch_pick(run, objects, grasp, baseline)
         return
-    objects = _objects_in_run(run, objects, "selection")
+    objects = _objects_in_run(run, objects, "selection", "cograsp select")
+    explicit: dict[str, dict[str, Any]] = {"check": {"trials": trials}}
+    saved = RunFolder(run).load_config()
+    if saved is None or not saved.select.checkpoint:
+        # objects named with --objects may still need a selection: the run's own net makes it
+        # (the run's config keeps the checkpoint `select` used, so a selection stays fresh)
+        default = run / "training" / "checkpoints" / "best.pt"
+        if default.is_file():
+            explicit["select"] = {"checkpoint": str(default.resolve())}
     _stage_command(["check", "check-baseline"], run, objects, preset, config, set_, force,
-                   executor, workers, fail_fast, seed, {"check": {"trials": trials}})
+                   executor, workers, fail_fast, seed, explicit)
 
 
 def _watch_pick(run: Path, objects: str | None, grasp: int, baseline: bool) -> None:
@@ -596,12 +642,16 @@ def pipeline(
         set_ = [*(set_ or []), f"run.address={address!r}"]
     if rerun is not None:
         _RERUN["option"] = rerun
+    from cograsp.training.train import TrainingInterrupted
+
     try:
         _stage_command(stages, out_dir, objects, preset, config, set_, force, executor,
                        workers, fail_fast, seed)
         _pipeline_reports(out_dir, objects)
         if post:
             _pipeline_training(out_dir, objects, force, post)
+    except TrainingInterrupted as exc:  # the next run resumes the training from last.pt
+        raise Interrupted(f"{exc}; the same command resumes it:\n  {command_line()}") from None
     finally:
         _close_rerun()
     if not _state["quiet"]:
@@ -616,6 +666,7 @@ def _pipeline_training(run: Path, objects: str | None, force: bool, steps: list[
     import time
 
     from cograsp.training.stage import evaluate_run, train_run
+    from cograsp.training.train import epochs_done
 
     folder = RunFolder(run)
     labels = [folder.path(o, "labels") for o in folder.units("labels")]
@@ -627,13 +678,19 @@ def _pipeline_training(run: Path, objects: str | None, force: bool, steps: list[
     training = run / "training"
     ckpt = training / "checkpoints" / "best.pt"
     newest = max(p.stat().st_mtime for p in labels)
-    if force or not ckpt.is_file() or ckpt.stat().st_mtime < newest:
-        if training.exists():  # trained on labels that changed since: keep it aside, start afresh
-            stale = run / f"training.stale-{time.strftime('%Y%m%d-%H%M%S')}"
-            shutil.move(str(training), stale)
-            console.print(f"labels changed since the last training: moved it to {stale}")
+    done = epochs_done(training / "checkpoints" / "last.pt")
+    fresh = not force and ckpt.is_file() and ckpt.stat().st_mtime >= newest
+    if not fresh and training.exists():  # trained on labels that changed since: keep it aside
+        stale = run / f"training.stale-{time.strftime('%Y%m%d-%H%M%S')}"
+        shutil.move(str(training), stale)
+        console.print(f"labels changed since the last training: moved it to {stale}")
+    resume = fresh and done < cfg.train.epochs  # an interrupted training of these labels
+    if resume:
+        console.print(f"resuming the training in {training} after epoch {done}")
+    if not fresh or resume:
         with _progress() as progress:
-            train_run([run], training, cfg, device="cpu", progress=_train_progress(progress))
+            train_run([run], training, cfg, device="cpu", resume=resume,
+                      progress=_train_progress(progress))
     if "select" not in steps:
         return
     sel_cfg = build_config(base=cfg, explicit={"select": {"checkpoint": str(ckpt.resolve())}})
@@ -644,7 +701,7 @@ def _pipeline_training(run: Path, objects: str | None, force: bool, steps: list[
             try:
                 md, _, _ = evaluate_run(RunFolder(run), ckpt, sel_cfg)
             except DataError as exc:  # e.g. no held-out object has a robot grasp
-                console.print(f"[yellow]table 1 skipped:[/] {exc}")
+                console.print(f"[yellow]table 1 skipped:[/] {escape(str(exc))}")
             else:
                 if not _state["quiet"]:
                     out.print(f"wrote {md}")
@@ -655,7 +712,7 @@ def _pipeline_training(run: Path, objects: str | None, force: bool, steps: list[
         try:
             md, _, _ = picks_report(RunFolder(run))  # a fresh view of the manifest the checks updated
         except DataError as exc:  # e.g. no object has a grasp to check
-            console.print(f"[yellow]table 2 skipped:[/] {exc}")
+            console.print(f"[yellow]table 2 skipped:[/] {escape(str(exc))}")
             return
         if not _state["quiet"]:
             out.print(f"wrote {md}")
@@ -752,7 +809,7 @@ def import_ycb_cmd(
         def on_done(oid: str, ok: bool, err: str | None) -> None:
             progress.update(task, advance=1)
             if not ok:
-                console.print(f"[red]failed[/] {oid}: {err}", highlight=False, soft_wrap=True)
+                console.print(f"[red]failed[/] {escape(oid)}: {escape(str(err))}", highlight=False, soft_wrap=True)
 
         try:
             failures = import_ycb(cat, from_dir, cfg, ids=ids, force=force, executor=ex,
