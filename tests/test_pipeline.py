@@ -260,3 +260,145 @@ def test_select_and_check_default_to_the_runs_objects(tiny_run, tmp_path):
         assert res.exit_code == 0, res.output
     assert not (run / "objects" / "builtin" / "hammer-0").exists()
     assert "builtin/hammer-0" not in RunFolder(run).units("object")
+
+
+# -- a new user's first hour (the README tour's issue): each of these failed before its fix ----
+
+def _cograsp_exe():
+    import sys
+    from pathlib import Path
+
+    return str(Path(sys.executable).parent / "cograsp")
+
+
+def test_every_file_kind_resolves_in_a_fresh_process(tmp_path):
+    """Kinds that later stages register (picks...) resolve without their modules imported
+    first: `cograsp view` on a run with pick checks used to fail with KeyError: 'picks'."""
+    import subprocess
+    import sys
+
+    code = ("from cograsp.run import RunFolder; r = RunFolder('run'); "
+            "print(r.rel_path('builtin/mug-0', 'picks'), r.rel_path('builtin/mug-0', 'picks_baseline'))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.split() == ["objects/builtin/mug-0/picks.h5", "objects/builtin/mug-0/picks_baseline.h5"]
+    from cograsp.errors import SchemaError
+    from cograsp.schema import file_kind
+
+    with pytest.raises(SchemaError, match="unknown file kind 'pickz'"):
+        file_kind("pickz")
+
+
+def test_select_defaults_to_the_runs_own_checkpoint(tiny_run, tmp_path):
+    run = tmp_path / "own"
+    shutil.copytree(tiny_run, run)
+    res = invoke("--quiet", "select", "--run", str(run), "--objects", "builtin/mug-0")
+    assert res.exit_code == 0, res.output
+    _, attrs = read_file(RunFolder(run).path("builtin/mug-0", "selection"), "selection")
+    assert attrs["checkpoint"] == str((run / "training" / "checkpoints" / "best.pt").resolve())
+    shutil.rmtree(run / "training")
+    res = invoke("select", "--run", str(run))
+    assert res.exit_code == 1 and "checkpoint not found" in res.output and "cograsp train --run" in res.output
+
+
+def test_check_and_select_without_results_name_the_step_before(tmp_path):
+    """Without --objects and with nothing to work on, they say which command comes first
+    instead of computing every stage for the config's default objects (and failing there)."""
+    run = tmp_path / "empty"
+    for args, first in ((("check",), "cograsp select --run"), (("select",), "checkpoint not found")):
+        res = invoke(*args, "--run", str(run))
+        assert res.exit_code == 1 and first in res.output, res.output
+    run.mkdir()
+    (run / "training" / "checkpoints").mkdir(parents=True)
+    (run / "training" / "checkpoints" / "best.pt").write_bytes(b"")
+    res = invoke("select", "--run", str(run))
+    assert res.exit_code == 1 and "cograsp robot-grasps --run" in res.output, res.output
+    assert not (run / "manifest.json").exists() and not (run / "objects").exists()
+
+
+def test_a_run_that_is_a_file_is_named(tmp_path):
+    path = tmp_path / "run.txt"
+    path.write_text("not a folder")
+    for args in (("render", "--run", str(path)), ("pipeline", "--out", str(path))):
+        res = invoke(*args)
+        assert res.exit_code == 1 and f"{path}: is a file, not a run folder" in res.output, res.output
+    assert path.read_text() == "not a folder"
+
+
+def test_unknown_set_section_is_named(tmp_path):
+    res = invoke("render", "--run", str(tmp_path / "r"), "--set", "labels.nope=1")
+    assert res.exit_code == 1
+    assert "unknown section [labels]" in res.output and "label" in res.output, res.output
+
+
+def _wait_for(predicate, seconds: float, what: str) -> None:
+    import time
+
+    deadline = time.monotonic() + seconds
+    while not predicate():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.2)
+
+
+def test_ctrl_c_in_train_stops_at_a_batch_keeps_last_pt_and_resumes(tiny_run, tmp_path):
+    """One epoch numbering (log lines and the final line agree); Ctrl-C stops after a batch,
+    exits 130, keeps last.pt the last complete epoch and prints the --resume command."""
+    import re
+    import signal
+    import subprocess
+
+    from cograsp.training.train import epochs_done, load_checkpoint
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run, ignore=shutil.ignore_patterns("training"))
+    out = tmp_path / "train"
+    cmd = [_cograsp_exe(), "train", "--run", str(run), "--out", str(out), "--epochs", "500"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for(lambda: epochs_done(out / "checkpoints" / "last.pt") >= 1 or proc.poll() is not None,
+                  600, "the first epoch")
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, stdout + stderr
+    assert "training interrupted" in stderr and "--resume" in stderr and "Traceback" not in stderr
+    done = epochs_done(out / "checkpoints" / "last.pt")
+    assert 1 <= done < 500
+    ckpt = load_checkpoint(out / "checkpoints" / "last.pt")
+    assert len(ckpt["metrics"]["history"]) == done  # no half epoch in it
+    assert (out / "checkpoints" / f"epoch-{done:04d}.pt").is_file()
+    assert not (out / "checkpoints" / f"epoch-{done + 1:04d}.pt").exists()
+    res = subprocess.run([*cmd[:-1], str(done + 1), "--resume"], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stdout + res.stderr
+    logged = re.findall(r"epoch (\d+): loss", res.stderr)
+    assert logged == [str(done + 1)]  # the resumed run logs the next epoch, numbered from 1
+    best = re.search(r"\(epoch (\d+)\)", res.stdout)
+    assert best and 1 <= int(best.group(1)) <= done + 1
+    assert epochs_done(out / "checkpoints" / "last.pt") == done + 1
+
+
+def test_ctrl_c_in_the_pipeline_says_what_was_kept_and_how_to_resume(tmp_path):
+    import os
+    import signal
+    import subprocess
+
+    run = tmp_path / "run"
+    cmd = [_cograsp_exe(), "pipeline", "--preset", "tiny", "--out", str(run)]
+    # in its own session, so the Ctrl-C goes to its whole process group, as from a terminal
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        _wait_for(lambda: len(RunFolder(run).files) >= 1 or proc.poll() is not None, 600,
+                  "the first finished file")
+        os.killpg(proc.pid, signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130, stdout + stderr
+    assert "interrupted" in stderr and str(run / "manifest.json") in stderr
+    assert "cograsp pipeline --preset tiny --out" in stderr
+    res = invoke("inspect", str(run))
+    assert res.exit_code == 0, res.output  # what was kept is valid
