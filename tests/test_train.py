@@ -106,7 +106,9 @@ def test_same_seed_same_weights_and_resume_continues_the_run(tmp_path):
     # files: checkpoints load with weights_only, metrics JSON, learning curves PNG
     ck = torch.load(a.last_checkpoint, weights_only=True)
     assert set(ck) >= {"model", "optim", "epoch", "settings", "metrics"} and ck["epoch"] == 1
-    assert (tmp_path / "a/checkpoints/epoch-0000.pt").is_file() and a.best_checkpoint.is_file()
+    # files are numbered from 1, as the log numbers epochs: two epochs give 0001 and 0002
+    names = sorted(p.name for p in (tmp_path / "a/checkpoints").glob("epoch-*.pt"))
+    assert names == ["epoch-0001.pt", "epoch-0002.pt"] and a.best_checkpoint.is_file()
     doc = json.loads(a.metrics_path.read_text())
     assert len(doc["history"]) == 2 and "val_auroc" in doc["history"][0]
     assert a.curves_path.read_bytes()[:4] == b"\x89PNG"
