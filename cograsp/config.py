@@ -125,7 +125,9 @@ class TrainConfig:
     lr: float = opt(1e-3, "AdamW learning rate", low=0.0)
     split: str = opt("object", "validation split: by object (unseen objects, the reported numbers) or by pair",
                      choices=("object", "pair"))
-    val_fraction: float = opt(0.2, "share of objects (or pairs) held out", low=0.0, high=0.9)
+    val_fraction: float = opt(0.2, "share of objects (or pairs) held out for validation (checkpoint choice)", low=0.0, high=0.9)
+    test_fraction: float = opt(0.2, "share of objects held out as test objects: never trained on, never used "
+                                    "to choose the checkpoint; the tables report them", low=0.0, high=0.9)
     max_pairs: int = opt(20_000, "training pairs: a balanced random subset of this size", low=2)
     max_val_pairs: int = opt(5_000, "validation pairs at most (random subset)", low=1)
     sa1_centres: int = opt(128, "centres of the first set-abstraction level", low=4)
@@ -140,6 +142,9 @@ class SelectConfig:
     top: int = opt(5, "robot grasps kept per object (g_f)", low=1)
     aggregate: str = opt("mean", "aggregate of a candidate's scores over the hands: mean or worst case (min)",
                          choices=("mean", "min"))
+    hands: str = opt("blind", "hands the net selects against: blind (made without the object's annotated "
+                              "grasp region, which is ground truth for scoring only) or run (the run's hands.h5, "
+                              "made from the region: an oracle-region upper bound)", choices=("blind", "run"))
 
 
 @dataclass(frozen=True)
@@ -187,7 +192,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "robot": {"num": 24, "max_candidates": 4000},
         "hands": {"num": 6, "steps": 60, "batch": 16, "rounds": 2},
         "train": {"epochs": 1, "max_pairs": 64, "max_val_pairs": 64, "batch_size": 16,
-                  "sa1_centres": 32, "sa2_centres": 8, "val_fraction": 0.34},
+                  "sa1_centres": 32, "sa2_centres": 8, "val_fraction": 0.34, "test_fraction": 0.34},
         "select": {"top": 3},
         "check": {"trials": 2},
     },

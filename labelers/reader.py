@@ -7,8 +7,9 @@ Three pieces, all over plain arrays:
   ``source, object, robot_index, hand_index, label, S_d, S_a, S_n, hull_overlap``. Built by
   :meth:`PairIndex.from_sources` from every ``labels.h5`` (or shard pairs table) with one
   vectorised read per object; 100k pairs are a few numpy columns, never 100k Python objects.
-* :func:`split_by_object` (hold out whole objects, by id across every source) and
-  :func:`split_by_pair` (hold out random pairs).
+* :func:`split_by_object` (hold out whole objects, by id across every source),
+  :func:`split_by_pair` (hold out random pairs) and :func:`split_three_way` (train,
+  validation and never-seen test objects: what training and the tables use).
 * :class:`PairDataset` -- a ``torch.utils.data.Dataset`` whose items rebuild the three clouds
   of a pair from what is stored: ``PC^g`` from the grasp pose, opening and ``gripper_id`` with
   :func:`cograsp.datagen.gripper.gripper_points`; ``PC^h`` as the stored hand vertices at
@@ -424,6 +425,58 @@ def split_by_object(
     key_held = np.array([o in held for o in index.object_ids], bool)
     mask = key_held[index.object] if len(index) else np.zeros(0, bool)
     return index.subset(~mask), index.subset(mask)
+
+
+def split_three_way(
+    index: PairIndex, val_fraction: float = 0.2, test_fraction: float = 0.2, *,
+    mode: str = "object", rng: np.random.Generator | int,
+) -> tuple[PairIndex, PairIndex, PairIndex]:
+    """(train, validation, test) for honest evaluation: ``round(test_fraction * n_ids)`` object
+    ids are test objects, held out whole whatever ``mode`` (reported numbers are on objects no
+    training or checkpoint choice saw); then ``round(val_fraction * n_ids)`` more ids are the
+    validation objects (``mode="object"``), or ``val_fraction`` of the remaining pairs
+    (``mode="pair"``). One permutation of the sorted ids decides both, so the test objects of
+    a seed do not depend on ``val_fraction``.
+
+    Raises
+    ------
+    DataError
+        The fractions leave no training object.
+    """
+    _check_fraction(val_fraction)
+    _check_fraction(test_fraction)
+    ids = np.array(sorted(set(index.object_ids[k] for k in np.unique(index.object))), dtype=object)
+    order = _generator(rng).permutation(ids).tolist()
+    n_test = int(round(test_fraction * len(ids)))
+    n_val = int(round(val_fraction * len(ids))) if mode == "object" else 0
+    if n_test + n_val >= len(ids):
+        raise DataError(f"{len(ids)} labelled object(s): test_fraction {test_fraction} and "
+                        f"val_fraction {val_fraction} hold out {n_test} + {n_val}, leaving no "
+                        "training object; label more objects or lower the fractions")
+    test, val = set(order[:n_test]), set(order[n_test:n_test + n_val])
+
+    def rows_of(held: set) -> np.ndarray:
+        key = np.array([o in held for o in index.object_ids], bool)
+        return key[index.object] if len(index) else np.zeros(0, bool)
+
+    test_mask, val_mask = rows_of(test), rows_of(val)
+    rest = index.subset(~test_mask & ~val_mask)
+    if mode == "pair":
+        train, val_idx = split_by_pair(rest, val_fraction, rng=rng)
+        return train, val_idx, index.subset(test_mask)
+    return rest, index.subset(val_mask), index.subset(test_mask)
+
+
+def split_document(train: PairIndex, val: PairIndex, test: PairIndex, **settings: Any) -> dict:
+    """What ``split.json`` records: the objects and pair counts of each side, and ``settings``
+    (split mode, fractions, sources)."""
+
+    def objects(ix: PairIndex) -> list[str]:
+        return sorted(set(ix.row_object_ids().tolist()))
+
+    return {**settings, "train_objects": objects(train), "val_objects": objects(val),
+            "test_objects": objects(test), "train_pairs": len(train), "val_pairs": len(val),
+            "test_pairs": len(test)}
 
 
 def split_by_pair(

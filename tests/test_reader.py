@@ -437,3 +437,40 @@ def test_shard_of_another_major_is_refused(shard_dir, tmp_path):
         f.attrs["schema"] = "cograsp/2.0"
     with pytest.raises(SchemaError, match="shard-00000.h5.*cograsp/2.0"):
         PairIndex.from_sources([copy])
+
+
+def _index_of(n_objects: int, pairs_per_object: int = 5) -> PairIndex:
+    from cograsp.labelers.reader import COLUMNS
+
+    n = n_objects * pairs_per_object
+    obj = np.repeat(np.arange(n_objects), pairs_per_object)
+    cols = {c: np.zeros(n, dt) for c, dt in COLUMNS.items()}
+    cols["object"] = obj
+    cols["robot_index"] = np.tile(np.arange(pairs_per_object), n_objects)
+    return PairIndex((), [f"t/o-{k:02d}" for k in range(n_objects)], np.zeros(n_objects),
+                     np.full(n_objects, -1), cols)
+
+
+def test_three_way_split_is_disjoint_seeded_and_keeps_test_objects_apart():
+    from cograsp.errors import DataError
+    from cograsp.labelers.reader import split_document, split_three_way
+
+    index = _index_of(13)
+    train, val, test = split_three_way(index, 0.2, 0.2, rng=7)
+    ids = [set(x.row_object_ids().tolist()) for x in (train, val, test)]
+    assert [len(i) for i in ids] == [7, 3, 3]  # 13 objects: round(0.2 * 13) = 3 test, 3 validation
+    assert not (ids[0] & ids[1] or ids[0] & ids[2] or ids[1] & ids[2])
+    assert len(train) + len(val) + len(test) == len(index)
+    again = split_three_way(index, 0.2, 0.2, rng=7)
+    assert [set(x.row_object_ids().tolist()) for x in again] == ids
+    # the test objects of a seed do not move when the validation share changes
+    _, _, test2 = split_three_way(index, 0.4, 0.2, rng=7)
+    assert set(test2.row_object_ids().tolist()) == ids[2]
+    # pair mode: validation pairs come from the training objects; test objects stay whole
+    tr_p, va_p, te_p = split_three_way(index, 0.2, 0.2, mode="pair", rng=7)
+    assert set(te_p.row_object_ids().tolist()) == ids[2]
+    assert not set(va_p.row_object_ids().tolist()) & ids[2]
+    doc = split_document(train, val, test, split="object")
+    assert doc["test_objects"] == sorted(ids[2]) and doc["test_pairs"] == 15
+    with pytest.raises(DataError, match="no training object"):
+        split_three_way(_index_of(2), 0.5, 0.5, rng=0)  # one test, one validation, no training

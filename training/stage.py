@@ -8,6 +8,7 @@ The network and its training loop live in :mod:`cograsp.training.pointnet`,
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -30,7 +31,7 @@ def train_settings(cfg: Config):
     t = cfg.train
     net = NetSettings(sa1_centres=t.sa1_centres, sa2_centres=t.sa2_centres)
     return TrainSettings(seed=cfg.run.seed, epochs=t.epochs, batch_size=t.batch_size, lr=t.lr,
-                         split=t.split, val_fraction=t.val_fraction,
+                         split=t.split, val_fraction=t.val_fraction, test_fraction=t.test_fraction,
                          n_gripper_points=cfg.robot.n_points, n_hand_points=cfg.hands.n_points,
                          n_object_points=cfg.complete.n_points, net=net)
 
@@ -52,7 +53,7 @@ def train_run(sources: list[Path], out_dir: Path, cfg: Config, *, objects=None,
     """Train the pruning net on labelled runs: split by object (or pair), subsample a balanced
     training set of ``train.max_pairs`` pairs, validate on up to ``train.max_val_pairs``.
     Writes checkpoints, metrics and curves to ``out_dir`` and the split to ``split.json``."""
-    from cograsp.labelers.reader import PairDataset, PairIndex, split_by_object, split_by_pair
+    from cograsp.labelers.reader import PairDataset, PairIndex, split_document, split_three_way
     from cograsp.training.train import train
 
     settings = train_settings(cfg)
@@ -60,18 +61,18 @@ def train_run(sources: list[Path], out_dir: Path, cfg: Config, *, objects=None,
     if len(index) == 0:
         raise DataError(f"no labelled pairs in {', '.join(map(str, sources))}; run `cograsp label` first")
     rng = rng_for(cfg.run.seed, "train", "train/split")
-    split_fn = split_by_object if settings.split == "object" else split_by_pair
-    train_idx, val_idx = split_fn(index, settings.val_fraction, rng=rng)
+    # test objects are never seen: not trained on, not used to choose the checkpoint
+    train_idx, val_idx, test_idx = split_three_way(index, settings.val_fraction, settings.test_fraction,
+                                                   mode=settings.split, rng=rng)
     train_idx = train_idx.subset(_balanced_rows(train_idx.label.astype(bool), cfg.train.max_pairs, rng))
     if len(val_idx) > cfg.train.max_val_pairs:
         val_idx = val_idx.subset(np.sort(rng.choice(len(val_idx), cfg.train.max_val_pairs, replace=False)))
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    doc = {"split": settings.split, "train_pairs": len(train_idx), "val_pairs": len(val_idx),
-           "train_positive_fraction": float(train_idx.label.mean()) if len(train_idx) else 0.0,
-           "train_objects": sorted(set(train_idx.row_object_ids().tolist())),
-           "val_objects": sorted(set(val_idx.row_object_ids().tolist())),
-           "sources": [str(s) for s in sources]}
+    doc = split_document(train_idx, val_idx, test_idx, split=settings.split,
+                         val_fraction=settings.val_fraction, test_fraction=settings.test_fraction,
+                         sources=[str(s) for s in sources])
+    doc["train_positive_fraction"] = float(train_idx.label.mean()) if len(train_idx) else 0.0
     atomic_write_text(out_dir / SPLIT_FILE, json.dumps(doc, indent=2) + "\n")
 
     def ds(ix: Any):
@@ -85,19 +86,60 @@ def train_run(sources: list[Path], out_dir: Path, cfg: Config, *, objects=None,
 
 # -- selection stage ---------------------------------------------------------------------------
 
+
+def hand_grasps_for(rec, cfg: Config, n: int, rng: np.random.Generator, *, region_mask, model=None):
+    """``n`` hand grasps of object ``rec`` with the hand stage's settings (``cfg.hands``),
+    from ``rng``, in ``region_mask`` ((F,) bool over the render faces, or None: anywhere)."""
+    from cograsp.datagen.hand_grasps import synthesize_hand_grasps
+    from cograsp.datagen.hand_model import HandModel
+
+    h = cfg.hands
+    return synthesize_hand_grasps(
+        model or HandModel.default(), rec.volume_vertices, rec.volume_faces, n, rng,
+        render_vertices=rec.vertices, render_faces=rec.faces, region_mask=region_mask,
+        prior=h.prior, max_penetration_mm=h.max_penetration_mm, min_contacts=h.min_contacts,
+        steps=h.steps, batch=h.batch, rounds=h.rounds)
+
+
+def selection_hands(ctx: UnitContext) -> tuple[np.ndarray, str]:
+    """(K, Ph, 3) hand points the net selects against, and where they came from.
+
+    ``select.hands = "blind"`` (default): an object with an annotated grasp region gets hands
+    synthesised without it (its own seed stream): the region is ground truth for scoring, and
+    a deployed CoGrasp predicts hands from the object alone. Other objects, and ``"run"``, use
+    the run's hands.h5 (made from the region where there is one: the oracle-region bound)."""
+    from cograsp.datagen.hand_grasps import hand_point_ids
+    from cograsp.datagen.hand_model import HandModel
+    from cograsp.records import ObjectRecord
+
+    hands, _ = ctx.read("hands")
+    stored = hands["vertices"][:, hands["point_ids"]]
+    if ctx.cfg.select.hands == "run":
+        return stored, "run"
+    rec = ObjectRecord.from_arrays(*ctx.read("object"))
+    if not rec.region_mask.any():
+        return stored, "run (no annotated region)"
+    model = HandModel.default()
+    blind = hand_grasps_for(rec, ctx.cfg, ctx.cfg.hands.num, ctx.rng("blind-hands"),
+                            region_mask=None, model=model)
+    if blind.n_accepted == 0:
+        raise DataError(f"{ctx.unit}: no hand grasp without the annotated region was accepted; "
+                        "set select.hands = \"run\" to select against the run's hands")
+    return blind.vertices[:, hand_point_ids(model, ctx.cfg.hands.n_points)], "blind"
+
+
 def _stage_inputs(ctx: UnitContext):
     from cograsp.datagen.gripper import gripper_points, load_gripper
     from cograsp.labelers.reader import object_point_ids
 
     robot, robot_attrs = ctx.read("robot")
-    hands, _ = ctx.read("hands")
     cloud, _ = ctx.read("completion")
     points = cloud["points"][object_point_ids(ctx.unit, len(cloud["points"]), ctx.cfg.complete.n_points)]
     g = (gripper_points(load_gripper(str(robot_attrs["gripper_id"])), robot["poses"],
                         robot["openings"], n=ctx.cfg.robot.n_points)
          if len(robot["poses"]) else np.zeros((0, ctx.cfg.robot.n_points, 3)))
-    h = hands["vertices"][:, hands["point_ids"]]
-    return robot, points.astype(np.float32), g.astype(np.float32), h.astype(np.float32)
+    h, source = selection_hands(ctx) if len(robot["poses"]) else (np.zeros((0, ctx.cfg.hands.n_points, 3)), "none")
+    return robot, points.astype(np.float32), g.astype(np.float32), h.astype(np.float32), source
 
 
 def select_stage(ctx: UnitContext) -> Product:
@@ -113,7 +155,7 @@ def select_stage(ctx: UnitContext) -> Product:
     if ckpt is None or not ckpt.is_file():
         raise DataError(f"select: checkpoint {s.checkpoint or '(none)'} not found; train first "
                         "(`cograsp train`) or pass --checkpoint")
-    robot, points, g, h = _stage_inputs(ctx)
+    robot, points, g, h, hands_source = _stage_inputs(ctx)
     m, n = len(g), len(h)
     if m == 0 or n == 0:
         indices = np.zeros(0, np.int64)
@@ -130,12 +172,12 @@ def select_stage(ctx: UnitContext) -> Product:
               "poses": np.asarray(robot["poses"][indices], np.float64),
               "openings": np.asarray(robot["openings"][indices], np.float64)}
     attrs = {"checkpoint": str(ckpt), "checkpoint_sha256": sha256_file(ckpt),
-             "aggregate": s.aggregate, "top": int(s.top)}
+             "aggregate": s.aggregate, "top": int(s.top), "hands": hands_source}
     return Product(arrays, attrs)
 
 
-register(Stage(name="select", kind="selection", sections=("select",),
-               reads=("robot", "hands", "completion"),
+register(Stage(name="select", kind="selection", sections=("select", "hands"),
+               reads=("object", "robot", "hands", "completion"),
                compute="cograsp.training.stage:select_stage",
                help="the pruning net's choice of robot grasps g_f per object"))
 
@@ -143,23 +185,19 @@ register(Stage(name="select", kind="selection", sections=("select",),
 # -- evaluation --------------------------------------------------------------------------------
 
 def evaluate_run(run: RunFolder, checkpoint: Path, cfg: Config, *, objects: list[str] | None = None,
-                 n_hands: int = 4) -> tuple[Path, Path, dict]:
-    """The paper's Table 1 on held-out objects: for each, ``n_hands`` fresh hand grasps (a
+                 n_hands: int = 4, top: int = 1) -> tuple[Path, Path, dict]:
+    """The paper's Table 1 on test objects (default: the split's ``test_objects``, which no
+    training or checkpoint choice saw): for each, ``n_hands`` fresh hand grasps (a
     seed stream of their own, never the training hands); CoGrasp, robot-centric, random and
     oracle selections scored by S_a, S_d, S_n. Writes ``reports/table1.md`` and ``.json``."""
-    from cograsp.datagen.hand_grasps import hand_point_ids, synthesize_hand_grasps
+    from cograsp.datagen.hand_grasps import hand_point_ids
     from cograsp.datagen.hand_model import HandModel
     from cograsp.records import ObjectRecord
     from cograsp.training.evaluate import eval_object_from_run, evaluate_table1, write_table1
     from cograsp.training.train import load_model
 
     if objects is None:
-        ckpt = Path(checkpoint)
-        split = next((d / SPLIT_FILE for d in (ckpt.parent, ckpt.parent.parent)
-                      if (d / SPLIT_FILE).is_file()), ckpt.parent / SPLIT_FILE)
-        if not split.is_file():
-            raise DataError(f"{split}: no split beside the checkpoint; pass --objects to name the held-out objects")
-        objects = json.loads(split.read_text())["val_objects"]
+        objects = test_objects(checkpoint)
     have = set(run.units("robot")) & set(run.units("completion"))
     objects = [o for o in objects if o in have]
     if not objects:
@@ -172,24 +210,65 @@ def evaluate_run(run: RunFolder, checkpoint: Path, cfg: Config, *, objects: list
         rec = ObjectRecord.load(run.path(oid, "object"))
         if _robot_count(run, oid) == 0:  # "no grasp fits": nothing to select from
             continue
-        h = cfg.hands
-        fresh = synthesize_hand_grasps(
-            hand_model, rec.volume_vertices, rec.volume_faces, n_hands,
-            rng_for(cfg.run.seed, oid, "evaluate/fresh-hands"), render_vertices=rec.vertices,
-            render_faces=rec.faces, region_mask=rec.region_mask if rec.region_mask.any() else None,
-            prior=h.prior, max_penetration_mm=h.max_penetration_mm, min_contacts=h.min_contacts,
-            steps=h.steps, batch=h.batch, rounds=h.rounds)
+        region = rec.region_mask if rec.region_mask.any() else None
+
+        def synth(n: int, stream: str, region_mask: np.ndarray | None, rec=rec, oid=oid):
+            return hand_grasps_for(rec, cfg, n, rng_for(cfg.run.seed, oid, stream),
+                                   region_mask=region_mask, model=hand_model)
+
+        # the people of the evaluation hold where the annotation says (ground truth, scoring only)
+        fresh = synth(n_hands, "evaluate/fresh-hands", region)
         if fresh.n_accepted == 0:
             continue
-        records.append(eval_object_from_run(
+        e = eval_object_from_run(
             run.root, oid, fresh.vertices[:, point_ids], fresh.approach,
             n_gripper_points=cfg.robot.n_points, n_hand_points=cfg.hands.n_points,
-            n_object_points=cfg.complete.n_points))
+            n_object_points=cfg.complete.n_points)
+        # what CoGrasp may see of the hands: none made from the annotated region (no region
+        # predictor yet); the run's own hands, made from it, give the oracle-region bound
+        blind = synth(cfg.hands.num, "evaluate/selection-hands", None)
+        if blind.n_accepted == 0:
+            continue
+        records.append(dataclasses.replace(
+            e, select_hand_points=blind.vertices[:, point_ids].astype(np.float32),
+            oracle_region_hand_points=e.select_hand_points if region is not None else None))
     if not records:
-        raise DataError("no held-out object could be evaluated (no robot grasps or no fresh hands)")
-    result = evaluate_table1(records, model, top=1, rng=rng_for(cfg.run.seed, "evaluate", "evaluate/random"))
+        raise DataError("no test object could be evaluated (no robot grasps or no fresh hands)")
+    result = evaluate_table1(records, model, top=top, rng=rng_for(cfg.run.seed, "evaluate", "evaluate/random"))
     md, js = write_table1(result, run.reports)
     return md, js, result
+
+
+def split_of(checkpoint: Path) -> tuple[Path, dict]:
+    """The ``split.json`` of the training that wrote ``checkpoint`` (beside it or one folder
+    up) and its content."""
+    ckpt = Path(checkpoint)
+    split = next((d / SPLIT_FILE for d in (ckpt.parent, ckpt.parent.parent)
+                  if (d / SPLIT_FILE).is_file()), ckpt.parent / SPLIT_FILE)
+    if not split.is_file():
+        raise DataError(f"{split}: no split beside the checkpoint; pass --objects to name the test objects")
+    return split, json.loads(split.read_text())
+
+
+def test_objects(checkpoint: Path) -> list[str]:
+    """The objects the training of ``checkpoint`` never saw (neither trained on nor used to
+    choose the checkpoint): what the tables report by default.
+
+    Raises
+    ------
+    DataError
+        No split, a split written before test objects existed, or no test object.
+    """
+    split, doc = split_of(checkpoint)
+    if "test_objects" not in doc:
+        raise DataError(f"{split}: written before the train/validation/test split (its held-out "
+                        "objects chose the checkpoint, so they are no test objects); retrain, "
+                        "or pass --objects")
+    if not doc["test_objects"]:
+        raise DataError(f"{split}: no test objects (train.test_fraction "
+                        f"{doc.get('test_fraction')} of {len(doc['train_objects']) + len(doc['val_objects'])} "
+                        "objects rounds to none); label more objects or raise it")
+    return list(doc["test_objects"])
 
 
 def _robot_count(run: RunFolder, oid: str) -> int:

@@ -101,6 +101,8 @@ class TrainSettings:
                     choices=SPLIT_MODES)  # fmt: skip
     val_fraction: float = _f(0.2, "fraction of objects (or pairs) held out for validation",
                              low=0.0)  # fmt: skip
+    test_fraction: float = _f(0.2, "fraction of objects held out as test objects (never seen)",
+                              low=0.0)  # fmt: skip
     n_gripper_points: int = _f(256, "points of PC^g per pair (train_from_sources)", low=1)
     n_hand_points: int = _f(256, "points of PC^h per pair (train_from_sources)", low=1)
     n_object_points: int = _f(1024, "points of PC^c per pair (train_from_sources)", low=1)
@@ -118,6 +120,9 @@ class TrainSettings:
             problems.append(f"threshold: {self.threshold} is not in [0, 1]")
         if not 0.0 <= self.val_fraction < 1.0:
             problems.append(f"val_fraction: {self.val_fraction} is not in [0, 1)")
+        if not 0.0 <= self.test_fraction < 1.0 or self.val_fraction + self.test_fraction >= 1.0:
+            problems.append(f"test_fraction: {self.test_fraction} is not in [0, 1) or leaves no "
+                            f"training share beside val_fraction {self.val_fraction}")
         if not isinstance(self.net, NetSettings):
             problems.append(f"net: expected NetSettings, got {type(self.net).__name__}")
         if problems:
@@ -712,21 +717,19 @@ def train_from_sources(
         (:meth:`cograsp.labelers.reader.PairIndex.from_sources`)
     objects : selectors of the objects to use (None: all labelled objects)
     """
-    from cograsp.labelers.reader import PairDataset, PairIndex, split_by_object, split_by_pair
+    from cograsp.labelers.reader import PairDataset, PairIndex, split_document, split_three_way
 
     index = PairIndex.from_sources(list(sources), objects=objects)
     if len(index) == 0:
         raise DataError(f"no labelled pairs in {', '.join(map(str, sources))}")
     rng = np.random.default_rng([cfg.seed, SPLIT_STAGE])
-    split_fn = split_by_object if cfg.split == "object" else split_by_pair
-    train_idx, val_idx = split_fn(index, cfg.val_fraction, rng=rng)
+    train_idx, val_idx, test_idx = split_three_way(index, cfg.val_fraction, cfg.test_fraction,
+                                                   mode=cfg.split, rng=rng)  # fmt: skip
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     if int(os.environ.get("RANK", "0")) == 0:
-        held = sorted(set(val_idx.row_object_ids().tolist()))
-        doc = {"split": cfg.split, "val_fraction": cfg.val_fraction, "train_pairs": len(train_idx),
-               "val_pairs": len(val_idx), "val_objects": held,
-               "train_objects": sorted(set(train_idx.row_object_ids().tolist()))}  # fmt: skip
+        doc = split_document(train_idx, val_idx, test_idx, split=cfg.split,
+                             val_fraction=cfg.val_fraction, test_fraction=cfg.test_fraction)  # fmt: skip
         (out_dir / "split.json").write_text(json.dumps(doc, indent=2))
 
     def ds(ix: Any) -> PairDataset:
