@@ -528,12 +528,16 @@ def evaluate(
     ctx: typer.Context,
     run: Annotated[Path | None, typer.Option("--run", help="run folder")] = None,
     checkpoint: Annotated[Path | None, typer.Option("--checkpoint", help="default: <run>/training/checkpoints/best.pt")] = None,
-    objects: Annotated[str | None, typer.Option("--objects", help="held-out objects (default: the validation objects of the training split)")] = None,
+    objects: Annotated[str | None, typer.Option(
+        "--objects", help="objects to report (default: the test objects of the training split, which "
+                          "no training or checkpoint choice saw)")] = None,
     hands: Annotated[int, typer.Option("--hands", help="fresh hand grasps per object (the paper uses 4)")] = 4,
+    top: Annotated[int, typer.Option("--top", help="grasps each method selects per object (top-1 as in the paper, or top-k)")] = 1,
 ) -> None:
-    """The paper's Table 1 on held-out objects: S_a, S_d, S_n (mean +- std) of CoGrasp's
-    selection, a robot-centric baseline (robot-only quality), random and an oracle, against
-    fresh hand grasps; writes <run>/reports/table1.md and table1.json.
+    """The paper's Table 1 on test objects: S_a (both conventions), S_d, S_n (mean +- std) of
+    CoGrasp's selection (hands made without the annotated region), its oracle-region bound, a
+    robot-centric baseline (robot-only quality), random and an oracle, against fresh hand
+    grasps, beside the paper's rows; writes <run>/reports/table1.md and table1.json.
     `cograsp evaluate picks` writes Table 2 from the pick checks."""
     if ctx.invoked_subcommand is not None:
         return
@@ -545,7 +549,9 @@ def evaluate(
     cfg = _config(run, None, None, None, {})
     ckpt = _run_checkpoint(run, checkpoint)
     ids = [t.strip() for t in objects.split(",")] if objects else None
-    md, _, _ = evaluate_run(folder, ckpt, cfg, objects=ids, n_hands=hands)
+    if top < 1:
+        raise CograspError(f"--top must be at least 1, got {top}")
+    md, _, _ = evaluate_run(folder, ckpt, cfg, objects=ids, n_hands=hands, top=top)
     if not _state["quiet"]:
         out.print(md.read_text(), highlight=False)
         out.print(f"wrote {md}")
@@ -670,8 +676,9 @@ def _pipeline_training(run: Path, objects: str | None, force: bool, steps: list[
 
     folder = RunFolder(run)
     labels = [folder.path(o, "labels") for o in folder.units("labels")]
-    if len(labels) < 2:
-        console.print("[yellow]training skipped:[/] needs labelled pairs of at least 2 objects (one held out)")
+    if len(labels) < 3:
+        console.print("[yellow]training skipped:[/] needs labelled pairs of at least 3 objects "
+                      "(training, validation and test objects)")
         return
     cfg = folder.load_config()
     assert cfg is not None
@@ -700,7 +707,7 @@ def _pipeline_training(run: Path, objects: str | None, force: bool, steps: list[
         if force or not table.is_file() or table.stat().st_mtime < ckpt.stat().st_mtime:
             try:
                 md, _, _ = evaluate_run(RunFolder(run), ckpt, sel_cfg)
-            except DataError as exc:  # e.g. no held-out object has a robot grasp
+            except DataError as exc:  # e.g. no test object has a robot grasp
                 console.print(f"[yellow]table 1 skipped:[/] {escape(str(exc))}")
             else:
                 if not _state["quiet"]:

@@ -11,7 +11,9 @@ from torch import nn
 
 from cograsp.errors import ConfigError, DataError
 from cograsp.training.evaluate import (
+    METHOD_NAMES,
     METHODS,
+    PAPER_TABLE1,
     EvalObject,
     evaluate_table1,
     oracle_order,
@@ -145,13 +147,14 @@ def test_table1_has_four_finite_methods_and_the_oracle_beats_random(tmp_path):
     net = PruningNet(TINY, generator=torch.Generator().manual_seed(0))
     recs = _records()
     res = evaluate_table1(recs, net, top=1, rng=np.random.default_rng(0))
-    assert set(res["methods"]) == set(METHODS)
-    for m in METHODS:
+    here = [m for m in METHODS if m != "cograsp_oracle_region"]  # no oracle-region hands given
+    assert set(res["methods"]) == set(here)
+    for m in here:
         r = res["methods"][m]
         assert r["pairs"] == 3 * 4
-        for k in ("S_a", "S_d", "S_n", "positive_fraction"):
+        for k in ("S_a", "S_a_abs", "S_d", "S_n", "positive_fraction"):
             assert np.isfinite(r[k]["mean"]) and np.isfinite(r[k]["std"]) and r[k]["std"] >= 0
-    pf = {m: res["methods"][m]["positive_fraction"]["mean"] for m in METHODS}
+    pf = {m: res["methods"][m]["positive_fraction"]["mean"] for m in here}
     assert pf["oracle"] >= pf["random"] and pf["oracle"] >= max(pf.values()) - 1e-12
     # the robot-centric baseline takes the highest quality
     for rec, row in zip(recs, res["per_object"], strict=True):
@@ -165,7 +168,12 @@ def test_table1_has_four_finite_methods_and_the_oracle_beats_random(tmp_path):
     ]
     md, js = write_table1(res, tmp_path)
     text = md.read_text()
-    assert all(f"| {m} |" in text for m in METHODS) and "not quoted" in text
+    assert all(f"| {METHOD_NAMES[m]} |" in text for m in here)
+    assert METHOD_NAMES["cograsp_oracle_region"] not in text
+    # the paper's rows beside ours, its S_a in the |a_g.a_h| column
+    assert "| paper: CoGrasp (simulation, 92 objects, 4 hands per scene) | — | 0.675 ± 0.21 | 0.129 ± 0.05 | 0.037 ± 0.04 |" in text
+    assert "| paper: PointNetGPD (simulation, 92 objects, 4 hands per scene) | — | 0.492 ± 0.27 | 0.128 | 0.013 |" in text
+    assert "test/o-0" in text and set(PAPER_TABLE1) == {"CoGrasp", "Contact-GraspNet", "PointNetGPD"}
     doc = json.loads(js.read_text())
     assert doc["methods"]["oracle"]["pairs"] == 12
     with pytest.raises(DataError):
@@ -174,3 +182,42 @@ def test_table1_has_four_finite_methods_and_the_oracle_beats_random(tmp_path):
                      recs[0].quality[:3], recs[0].hand_points, recs[0].hand_approach)  # fmt: skip
     with pytest.raises(DataError, match="quality"):
         evaluate_table1([bad], net, rng=np.random.default_rng(0))
+
+
+def test_the_two_S_a_conventions_on_hand_computed_cases():
+    """S_a = -(a_g . a_h) (the paper's formula) and |a_g . a_h| (the released code), per
+    selected grasp over the fresh hands, by hand: a_h = z and (0.6, 0, 0.8);
+    a_g = z -> dots (1, 0.8): S_a -0.9, |.| 0.9; a_g = -z -> (-1, -0.8): 0.9, 0.9;
+    a_g = x -> (0, 0.6): -0.3, 0.3."""
+    obj, G, H, _, _ = _scene(0, M=3, N=2)
+    ag = np.array([[0, 0, 1.0], [0, 0, -1.0], [1.0, 0, 0]])
+    ah = np.array([[0, 0, 1.0], [0.6, 0, 0.8]])
+    net = PruningNet(TINY, generator=torch.Generator().manual_seed(0))
+    expected = {0: (-0.9, 0.9), 1: (0.9, 0.9), 2: (-0.3, 0.3)}
+    for best, (signed, absolute) in expected.items():
+        q = np.full(3, 0.1)
+        q[best] = 1.0  # the robot-centric row takes this candidate
+        res = evaluate_table1([EvalObject("t/o", obj, G, ag, q, H, ah)], net, top=1,
+                              rng=np.random.default_rng(0))
+        row = res["per_object"][0]["robot_centric"]
+        assert row["indices"] == [best]
+        assert row["S_a"] == pytest.approx(signed) and row["S_a_abs"] == pytest.approx(absolute)
+        m = res["methods"]["robot_centric"]
+        assert m["S_a"]["std"] == pytest.approx(0.1 if best < 2 else 0.3)
+
+
+def test_oracle_region_row_uses_its_own_hands():
+    """CoGrasp selects against the hands it is given; the oracle-region row against the
+    region hands: a scorer that prefers far gripper/hand centroids picks differently for two
+    hand sets on opposite sides."""
+    obj, G, H, ag, ah = _scene(3, M=8, N=4)
+    q = np.zeros(8)
+    side = np.sign(G.mean(1)[:, 0])
+    blind = np.tile(np.array([0.1, 0, 0], np.float32), (2, 16, 1))  # hands at +x
+    region = -blind  # hands at -x
+    rec = EvalObject("t/o", obj, G, ag, q, H, ah, select_hand_points=blind,
+                     oracle_region_hand_points=region)
+    res = evaluate_table1([rec], CentroidDistance(), top=1, rng=np.random.default_rng(0))
+    row = res["per_object"][0]
+    assert set(res["methods"]) == set(METHODS)
+    assert side[row["cograsp"]["indices"][0]] < 0 < side[row["cograsp_oracle_region"]["indices"][0]]

@@ -4,12 +4,16 @@ Protocol (per held-out object, :class:`EvalObject`):
 
 1. The caller provides the robot candidates (``PC^g``, approach ``a_g``, robot-only ``quality``)
    and **fresh** hand grasps (the paper uses 4 per object), never seen in training.
-2. Four methods each pick ``top`` candidates:
+2. Each method picks ``top`` candidates:
 
    * ``cograsp`` -- :func:`~cograsp.training.select.select_grasps`: the network's ĉ against
      the hands it is given (``select_hand_points``: the hands a deployment would predict for
-     the object, e.g. the hand stage's; when None, the fresh hands themselves), aggregated
-     over hands (``aggregate``);
+     the object; :func:`cograsp.training.stage.evaluate_run` synthesises them **without** the
+     object's annotated grasp region, which is ground truth for scoring only; when None, the
+     fresh hands themselves), aggregated over hands (``aggregate``);
+   * ``cograsp_oracle_region`` -- the same with ``oracle_region_hand_points``: hands made
+     from the annotated region (the run's hand stage). An upper bound, present only when
+     given: it sees where the evaluation's people hold the object;
    * ``robot_centric`` -- the highest robot-only ``quality`` (the role Contact-GraspNet plays
      in the paper: a stable grasp that ignores the human);
    * ``random`` -- uniformly without replacement (``rng``);
@@ -21,15 +25,18 @@ Protocol (per held-out object, :class:`EvalObject`):
 3. Each selected grasp is scored against every fresh hand with
    :func:`cograsp.labelers.metrics.pair_scores` (the label stage's definitions and variant).
    A method's ``S_a``, ``S_d``, ``S_n`` are the mean ± standard deviation over all its
-   (object, selected grasp, fresh hand) pairs; ``positive_fraction`` is the share of those
+   (object, selected grasp, fresh hand) pairs. ``S_a`` is the paper's printed formula
+   ``−(a_g·a_h)`` (random directions: 0.00 ± 0.58); ``S_a_abs`` is ``|a_g·a_h|``, what the
+   authors' released code computes and what the paper's Table 1 numbers fit (random
+   directions: 0.50 ± 0.29), so the paper's rows sit in that column; ``positive_fraction`` is the share of those
    pairs labelled ``c = 1``. Higher ``S_a`` (opposed approaches) and larger ``S_d``/``S_n``
    (more room between hand and gripper) are better.
 4. Beside the table: the network's label-prediction metrics (:func:`~cograsp.training.train.
    classification_metrics`) on every (candidate, fresh hand) pair of the held-out objects.
 
-Paper numbers: CoGrasp (Keshari, Ren, Qureshi, ICRA 2023) Table 1 could not be retrieved when
-this module was written, so :func:`write_table1` prints no paper column (``PAPER_TABLE1`` is
-empty; fill it from the paper, never from memory).
+Paper numbers (:data:`PAPER_TABLE1`): CoGrasp (Keshari, Ren, Qureshi, ICRA 2023), Table 1,
+simulation, 92 objects, 4 hands per scene, mean ± std, metres; PointNetGPD's S_d and S_n are
+printed without a std there.
 """
 
 from __future__ import annotations
@@ -49,10 +56,15 @@ from cograsp.labelers.metrics import LabelVariant, median_labels, pair_scores
 from cograsp.training.select import AGGREGATES, score_pairs, top_indices
 from cograsp.training.train import classification_metrics, json_safe
 
-METHODS = ("cograsp", "robot_centric", "random", "oracle")
-SCORES = ("S_a", "S_d", "S_n")
-# The paper's Table 1 as {method: {score: (mean, std)}}; empty: not retrieved (see above).
-PAPER_TABLE1: dict[str, dict[str, tuple[float, float]]] = {}
+METHODS = ("cograsp", "cograsp_oracle_region", "robot_centric", "random", "oracle")
+SCORES = ("S_a", "S_a_abs", "S_d", "S_n")
+# The paper's Table 1 as {method: {score: (mean, std or None)}}; its S_a fits |a_g·a_h|.
+PAPER_TABLE1: dict[str, dict[str, tuple[float, float | None]]] = {
+    "CoGrasp": {"S_a_abs": (0.675, 0.21), "S_d": (0.129, 0.05), "S_n": (0.037, 0.04)},
+    "Contact-GraspNet": {"S_a_abs": (0.527, 0.24), "S_d": (0.117, 0.04), "S_n": (0.029, 0.04)},
+    "PointNetGPD": {"S_a_abs": (0.492, 0.27), "S_d": (0.128, None), "S_n": (0.013, None)},
+}
+PAPER_SETTING = "simulation, 92 objects, 4 hands per scene"
 
 
 @dataclass(frozen=True)
@@ -68,6 +80,8 @@ class EvalObject:
     hand_approach : (N, 3) float, unit ``a_h`` of the fresh hands
     select_hand_points : (K, Ph, 3) float or None, the hands the network sees when selecting
         (None: the fresh hands)
+    oracle_region_hand_points : (K', Ph, 3) float or None, hands made from the annotated
+        grasp region, for the upper-bound row ``cograsp_oracle_region`` (None: no such row)
     """
 
     object_id: str
@@ -78,6 +92,7 @@ class EvalObject:
     hand_points: np.ndarray
     hand_approach: np.ndarray
     select_hand_points: np.ndarray | None = None
+    oracle_region_hand_points: np.ndarray | None = None
 
     def check(self) -> None:
         """Raise DataError naming every shape mismatch."""
@@ -141,8 +156,9 @@ def evaluate_table1(
 
     Returns a JSON-ready dict:
 
-    ``methods`` : {method: {"S_a"|"S_d"|"S_n"|"positive_fraction": {"mean", "std"},
-        "pairs": int}} (S_d, S_n in metres, S_a unitless),
+    ``methods`` : {method: {"S_a"|"S_a_abs"|"S_d"|"S_n"|"positive_fraction": {"mean", "std"},
+        "pairs": int}} (S_d, S_n in metres, S_a unitless; ``cograsp_oracle_region`` only when
+        some record has ``oracle_region_hand_points``),
     ``per_object`` : [{"object_id", "candidates", "hands", method: {"indices": [...],
         "S_a"/"S_d"/"S_n"/"positive_fraction": mean over its pairs}}],
     ``label_metrics`` : the network's :func:`classification_metrics` on every (candidate,
@@ -160,8 +176,10 @@ def evaluate_table1(
         raise DataError("evaluate_table1: no held-out objects")
     for r in records:
         r.check()
+    methods_here = [m for m in METHODS if m != "cograsp_oracle_region"
+                    or any(r.oracle_region_hand_points is not None for r in records)]
     per_method: dict[str, dict[str, list[np.ndarray]]] = {
-        m: {k: [] for k in (*SCORES, "positive_fraction")} for m in METHODS
+        m: {k: [] for k in (*SCORES, "positive_fraction")} for m in methods_here
     }
     per_object = []
     net_probs, net_labels = [], []
@@ -174,23 +192,29 @@ def evaluate_table1(
                                   batch=batch)  # fmt: skip
         net_probs.append(fresh_probs.ravel())
         net_labels.append(labels.ravel())
-        if r.select_hand_points is None:
-            sel_probs = fresh_probs
-        else:
-            sel_probs = score_pairs(model, r.object_points, r.gripper_points,
-                                    r.select_hand_points, batch=batch)  # fmt: skip
-        agg = sel_probs.mean(1) if aggregate == "mean" else sel_probs.min(1)
+        # the released code's convention beside the paper's formula (the labels stay the paper's)
+        S_a_abs = np.abs(np.asarray(r.gripper_approach, np.float64) @ np.asarray(r.hand_approach, np.float64).T)
+
+        def net_choice(hands: np.ndarray | None, r: EvalObject = r, fresh: np.ndarray = fresh_probs) -> np.ndarray:
+            """The network's top candidates against ``hands`` (None: the fresh hands)."""
+            probs = fresh if hands is None else score_pairs(
+                model, r.object_points, r.gripper_points, hands, batch=batch)
+            return top_indices(probs.mean(1) if aggregate == "mean" else probs.min(1), top)
+
         picks = {
-            "cograsp": top_indices(agg, top),
+            "cograsp": net_choice(r.select_hand_points),
             "robot_centric": top_indices(np.asarray(r.quality, np.float64), top),
             "random": np.sort(rng.choice(M, size=min(top, M), replace=False)).astype(np.int64),
             "oracle": oracle_order(labels, sc.S_d, sc.S_a)[:top],
         }
+        if "cograsp_oracle_region" in per_method:
+            hands = r.oracle_region_hand_points
+            picks["cograsp_oracle_region"] = net_choice(hands if hands is not None else r.select_hand_points)
         row: dict[str, Any] = {"object_id": r.object_id, "candidates": M,
                                "hands": len(r.hand_points)}  # fmt: skip
         for m, idx in picks.items():
-            vals = {"S_a": sc.S_a[idx], "S_d": sc.S_d[idx], "S_n": sc.S_n[idx],
-                    "positive_fraction": labels[idx].astype(np.float64)}  # fmt: skip
+            vals = {"S_a": sc.S_a[idx], "S_a_abs": S_a_abs[idx], "S_d": sc.S_d[idx],
+                    "S_n": sc.S_n[idx], "positive_fraction": labels[idx].astype(np.float64)}  # fmt: skip
             for k, v in vals.items():
                 per_method[m][k].append(v)
             row[m] = {"indices": idx.tolist(), **{k: float(v.mean()) for k, v in vals.items()}}
@@ -214,6 +238,7 @@ def evaluate_table1(
             "selection_hands": "given"
             if any(r.select_hand_points is not None for r in records)
             else "fresh",
+            "object_ids": [r.object_id for r in records],
         },
     }
 
@@ -224,44 +249,65 @@ def _fmt(d: dict[str, float], digits: int = 4) -> str:
     return f"{d['mean']:.{digits}f} ± {d['std']:.{digits}f}"
 
 
+METHOD_NAMES = {
+    "cograsp": "CoGrasp (selection hands without the annotated region)",
+    "cograsp_oracle_region": "CoGrasp, oracle region (upper bound: hands from the annotated region)",
+    "robot_centric": "robot-centric (robot-only quality)",
+    "random": "random",
+    "oracle": "oracle (upper bound: labels of the evaluation hands)",
+}
+
+
+def _paper_cell(d: dict[str, tuple[float, float | None]], key: str) -> str:
+    if key not in d:
+        return "—"
+    mean, std = d[key]
+    return f"{mean:.3f}" if std is None else f"{mean:.3f} ± {std:.2f}"
+
+
 def write_table1(result: dict[str, Any], out_dir: Path) -> tuple[Path, Path]:
     """Write ``table1.md`` and ``table1.json`` into ``out_dir``; returns their paths.
 
-    The Markdown holds the four methods' S_a, S_d, S_n (mean ± std; S_d and S_n in metres)
-    and positive fraction, the paper's values where :data:`PAPER_TABLE1` has them (else a note
-    that they are not quoted), and the network's label-prediction metrics."""
+    The Markdown holds each method's S_a in both conventions, S_d, S_n (mean ± std; S_d and
+    S_n in metres) and positive fraction, the paper's rows beside ours (:data:`PAPER_TABLE1`;
+    its S_a in the ``|a_g·a_h|`` column), the test objects, and the network's
+    label-prediction metrics."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     s = result["settings"]
+    ids = s.get("object_ids", [])
     lines = [
-        "# Table 1: human-aware grasp selection on held-out objects",
+        "# Table 1: human-aware grasp selection on test objects",
         "",
-        f"{s['objects']} objects, {', '.join(map(str, s['hands_per_object']))} fresh hand "
+        f"{s['objects']} test object(s), {', '.join(map(str, s['hands_per_object']))} fresh hand "
         f"grasp(s) each, top {s['top']} grasp(s) per method, network aggregate "
-        f"`{s['aggregate']}`, selection hands: {s['selection_hands']}. Mean ± std over "
-        "(object, selected grasp, fresh hand) pairs; S_d and S_n in metres. Higher is better.",
+        f"`{s['aggregate']}`. Mean ± std over (object, selected grasp, fresh hand) pairs; S_d "
+        "and S_n in metres. Higher is better. S_a is the paper's formula −(a_g·a_h) (random "
+        "directions: 0.00 ± 0.58); |a_g·a_h| is the authors' released code, which the paper's "
+        "numbers fit (random directions: 0.50 ± 0.29).",
         "",
-        "| method | S_a | S_d (m) | S_n (m) | positive pairs | pairs |",
-        "|---|---|---|---|---|---|",
+        f"Test objects: {', '.join(ids) if ids else 'n/a'}.",
+        "",
+        "| method | S_a −(a_g·a_h) | S_a \\|a_g·a_h\\| | S_d (m) | S_n (m) | positive pairs | pairs |",
+        "|---|---|---|---|---|---|---|",
     ]
     for m in METHODS:
+        if m not in result["methods"]:
+            continue
         r = result["methods"][m]
-        lines.append(f"| {m} | {_fmt(r['S_a'])} | {_fmt(r['S_d'])} | {_fmt(r['S_n'])} | "
-                     f"{_fmt(r['positive_fraction'], 3)} | {r['pairs']} |")  # fmt: skip
-    lines.append("")
-    if PAPER_TABLE1:
-        lines += ["Paper (Keshari et al. 2023, Table 1), for reference:", "",
-                  "| method | S_a | S_d | S_n |", "|---|---|---|---|"]  # fmt: skip
-        for m, d in PAPER_TABLE1.items():
-            cells = [f"{d[k][0]} ± {d[k][1]}" if k in d else "" for k in SCORES]
-            lines.append(f"| {m} | " + " | ".join(cells) + " |")
-    else:
-        lines.append("The paper's Table 1 values are not quoted: they could not be retrieved "
-                     "when this report was written (no numbers are filled in from memory).")  # fmt: skip
+        lines.append(f"| {METHOD_NAMES[m]} | {_fmt(r['S_a'])} | {_fmt(r['S_a_abs'])} | {_fmt(r['S_d'])} | "
+                     f"{_fmt(r['S_n'])} | {_fmt(r['positive_fraction'], 3)} | {r['pairs']} |")  # fmt: skip
+    for m, d in PAPER_TABLE1.items():
+        lines.append(f"| paper: {m} ({PAPER_SETTING}) | — | {_paper_cell(d, 'S_a_abs')} | "
+                     f"{_paper_cell(d, 'S_d')} | {_paper_cell(d, 'S_n')} | — | — |")
     lm = result["label_metrics"]
     lines += [
         "",
-        "## Network label prediction on the held-out pairs",
+        "The paper's rows are its Table 1 (Keshari, Ren, Qureshi, ICRA 2023); its robot-centric "
+        "baselines are Contact-GraspNet and PointNetGPD, ours ranks the run's own candidates by "
+        "robot-only quality.",
+        "",
+        "## Network label prediction on the test pairs",
         "",
         "| accuracy | precision | recall | F1 | AUROC | pairs | positives |",
         "|---|---|---|---|---|---|---|",
@@ -273,8 +319,10 @@ def write_table1(result: dict[str, Any], out_dir: Path) -> tuple[Path, Path]:
     ]  # fmt: skip
     md = out_dir / "table1.md"
     js = out_dir / "table1.json"
+    paper = {m: {k: list(v) for k, v in d.items()} for m, d in PAPER_TABLE1.items()}
     for path, text in ((md, "\n".join(lines)),
-                       (js, json.dumps(json_safe({**result, "paper": PAPER_TABLE1}), indent=2))):  # fmt: skip
+                       (js, json.dumps(json_safe({**result, "paper": paper, "paper_setting": PAPER_SETTING}),
+                                       indent=2))):  # fmt: skip
         tmp = path.with_name(path.name + ".tmp")
         tmp.write_text(text)
         os.replace(tmp, path)
