@@ -229,7 +229,10 @@ SELECTION = FileKind(
         Dataset("openings", "f8", ("P",), "their openings, metres"),
     ),
     attrs={"checkpoint": "checkpoint file used", "checkpoint_sha256": "its sha256",
-           "aggregate": "mean | min over the hands", "top": "P requested"},
+           "aggregate": "mean | min over the hands", "top": "P requested",
+           "hands": "hands the net selected against: blind (synthesised without the annotated "
+                    "region; pair_scores' columns are those hands, not hands.h5's), run (hands.h5: "
+                    "the oracle-region bound) or run (no annotated region)"},
 )
 
 KINDS: dict[str, FileKind] = {k.kind: k for k in (OBJECT, VIEWS, SCENE, COMPLETION, ROBOT, HANDS, LABELS, SELECTION)}

@@ -402,3 +402,22 @@ def test_ctrl_c_in_the_pipeline_says_what_was_kept_and_how_to_resume(tmp_path):
     assert "cograsp pipeline --preset tiny --out" in stderr
     res = invoke("inspect", str(run))
     assert res.exit_code == 0, res.output  # what was kept is valid
+
+
+def test_selection_hands_are_blind_to_the_annotated_region(tiny_run, tmp_path):
+    """The net selects against hands made without the object's annotated grasp region (ground
+    truth for scoring only); select.hands = run is the oracle-region bound."""
+    folder = RunFolder(tiny_run)
+    regions = {o: ObjectRecord.load(folder.path(o, "object")).region_mask.any() for o in folder.units("selection")}
+    assert any(regions.values())
+    for oid, has_region in regions.items():
+        _, attrs = read_file(folder.path(oid, "selection"), "selection")
+        assert attrs["hands"] == ("blind" if has_region else "run (no annotated region)")
+    run = tmp_path / "oracle"
+    shutil.copytree(tiny_run, run)
+    oid = next(o for o, r in regions.items() if r)
+    res = invoke("--quiet", "select", "--run", str(run), "--objects", oid, "--set", "select.hands=run")
+    assert res.exit_code == 0, res.output
+    arrays, attrs = read_file(RunFolder(run).path(oid, "selection"), "selection")
+    hands, _ = read_file(RunFolder(run).path(oid, "hands"), "hands")
+    assert attrs["hands"] == "run" and arrays["pair_scores"].shape[1] == len(hands["vertices"])

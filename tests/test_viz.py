@@ -421,7 +421,7 @@ def _write_selection_and_picks(run: Path, oid: str) -> tuple[np.ndarray, np.ndar
     common = {"stage": "test", "config_json": "{}", "seed": 0, "object_id": oid}
     write_file(folder.path(oid, "selection"), "selection", sel, **common,
                attrs={"checkpoint": "x.pt", "checkpoint_sha256": "0" * 64, "aggregate": "mean",
-                      "top": 3})
+                      "top": 3, "hands": "run"})
     failure = np.zeros((3, 2), np.int8)
     failure[1, 1] = FAILURE_TYPES.index("drop")
     failure[2] = FAILURE_TYPES.index("unreachable")
