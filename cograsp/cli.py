@@ -388,9 +388,16 @@ def _objects_in_run(run: Path, objects: str | None, kind: str, first: str) -> st
     return ",".join(have)
 
 
+def _default_checkpoint(run: Path) -> Path:
+    """The run's own training: its cross-validation map ``<run>/training/folds/folds.json``
+    when there is one, else ``<run>/training/checkpoints/best.pt``."""
+    folds = run / "training" / "folds" / "folds.json"
+    return folds if folds.is_file() else run / "training" / "checkpoints" / "best.pt"
+
+
 def _run_checkpoint(run: Path, given: Path | None) -> Path:
-    """``--checkpoint``, else the run's own training: ``<run>/training/checkpoints/best.pt``."""
-    ckpt = given if given is not None else run / "training" / "checkpoints" / "best.pt"
+    """``--checkpoint``, else the run's own training (:func:`_default_checkpoint`)."""
+    ckpt = given if given is not None else _default_checkpoint(run)
     if not ckpt.is_file():
         hint = "" if given is not None else f"; train first (`cograsp train --run {run}`) or pass --checkpoint"
         raise CograspError(f"{ckpt}: checkpoint not found{hint}")
@@ -462,11 +469,16 @@ def train(
     device: Annotated[str, typer.Option("--device", help="cpu | cuda")] = "cpu",
     resume: Annotated[bool, typer.Option("--resume", help="continue from <out>/checkpoints/last.pt")] = False,
     labels: Annotated[str, typer.Option("--labels", help="computed | reviewed | majority (annotator verdicts where they exist; ties keep the computed label)")] = "computed",
+    folds: Annotated[int | None, typer.Option(
+        "--folds", help="cross-validation: K nets (<out>/folds/fold-k), every object a test object of one; "
+                        "writes <out>/folds/folds.json for select/evaluate --checkpoint")] = None,
 ) -> None:
-    """Train the pruning network on labelled pairs (BCE, AdamW, balanced subset, split by
-    object). Writes checkpoints, metrics.json and learning curves; resume with --resume.
+    """Train the pruning network on labelled pairs (BCE, AdamW, balanced subset), splitting the
+    objects into training, validation (checkpoint choice) and test objects (never seen; what
+    the tables report; split.json). Writes checkpoints, metrics.json and learning curves;
+    resume with --resume. --folds K trains one net per fold so every object is tested once.
     Data-parallel: torchrun --nproc_per_node 2 -m cograsp.training.train (docs/training.md)."""
-    from cograsp.training.stage import train_run
+    from cograsp.training.stage import train_folds, train_run
 
     if labels != "computed":  # annotators' verdicts from <run>/reviews.sqlite (cograsp review)
         from cograsp.viz.review import install_review_reader
@@ -478,11 +490,23 @@ def train(
     out_dir = out_dir or run / "training"
     from cograsp.training.train import TrainingInterrupted
 
+    sources, chosen = [run, *(data or [])], objects.split(",") if objects else None
     try:
         with _progress() as progress:
-            result = train_run([run, *(data or [])], out_dir, cfg, objects=objects.split(",") if objects else None,
+            if folds is not None:
+                if folds < 2:
+                    raise CograspError(f"--folds must be at least 2, got {folds}")
+                path = train_folds(sources, out_dir / "folds", cfg, folds, objects=chosen, device=device,
+                                   progress=_train_progress(progress),
+                                   on_fold=lambda k, n: log.info("fold %d of %d", k + 1, n))
+                out.print(f"wrote {path}: {folds} nets, every object a test object of one; select and "
+                          f"evaluate with --checkpoint {path}", highlight=False)
+                return
+            result = train_run(sources, out_dir, cfg, objects=chosen,
                                device=device, resume=resume, progress=_train_progress(progress))
     except TrainingInterrupted as exc:
+        if folds is not None:  # finished folds are kept; the same command trains the rest
+            raise Interrupted(f"{exc}; the same command continues the folds:\n  {command_line()}") from None
         again = command_line("--resume") if exc.last is not None else command_line()
         raise Interrupted(f"{exc}; continue with:\n  {again}") from None
     last = result.history[-1] if result.history else {}
@@ -498,7 +522,8 @@ def train(
 def select(
     run: RunOpt,
     checkpoint: Annotated[Path | None, typer.Option(
-        "--checkpoint", help="pruning-net checkpoint (.pt); default: <run>/training/checkpoints/best.pt")] = None,
+        "--checkpoint", help="pruning-net checkpoint (.pt) or a cross-validation folds.json; default: "
+                             "<run>/training/folds/folds.json if there is one, else <run>/training/checkpoints/best.pt")] = None,
     objects: ObjectsOpt = None, preset: PresetOpt = None, config: ConfigOpt = None, set_: SetOpt = None,
     force: ForceOpt = False, executor: ExecutorOpt = None, workers: WorkersOpt = None,
     fail_fast: FailFastOpt = False, seed: SeedOpt = None,
@@ -527,7 +552,9 @@ app.add_typer(evaluate_app, name="evaluate")
 def evaluate(
     ctx: typer.Context,
     run: Annotated[Path | None, typer.Option("--run", help="run folder")] = None,
-    checkpoint: Annotated[Path | None, typer.Option("--checkpoint", help="default: <run>/training/checkpoints/best.pt")] = None,
+    checkpoint: Annotated[Path | None, typer.Option(
+        "--checkpoint", help=".pt or folds.json; default: <run>/training/folds/folds.json if there is one, "
+                             "else <run>/training/checkpoints/best.pt")] = None,
     objects: Annotated[str | None, typer.Option(
         "--objects", help="objects to report (default: the test objects of the training split, which "
                           "no training or checkpoint choice saw)")] = None,
@@ -598,7 +625,7 @@ def check(
     if saved is None or not saved.select.checkpoint:
         # objects named with --objects may still need a selection: the run's own net makes it
         # (the run's config keeps the checkpoint `select` used, so a selection stays fresh)
-        default = run / "training" / "checkpoints" / "best.pt"
+        default = _default_checkpoint(run)
         if default.is_file():
             explicit["select"] = {"checkpoint": str(default.resolve())}
     _stage_command(["check", "check-baseline"], run, objects, preset, config, set_, force,

@@ -443,28 +443,60 @@ def split_three_way(
     DataError
         The fractions leave no training object.
     """
-    _check_fraction(val_fraction)
     _check_fraction(test_fraction)
+    order = _id_order(index, rng)
+    n_test = int(round(test_fraction * len(order)))
+    return _split_after_test(index, order[:n_test], order[n_test:], val_fraction, mode, rng,
+                             f"test_fraction {test_fraction}")
+
+
+def split_fold(
+    index: PairIndex, fold: int, folds: int, val_fraction: float = 0.2, *,
+    mode: str = "object", rng: np.random.Generator | int,
+) -> tuple[PairIndex, PairIndex, PairIndex]:
+    """(train, validation, test) of cross-validation fold ``fold`` of ``folds``: the sorted
+    object ids in one seeded permutation, cut into ``folds`` near-equal parts; part ``fold``
+    is the test objects, so over all folds every object is a test object exactly once. The
+    validation objects (``round(val_fraction * n_ids)``) are the next ids after the test part
+    in the permutation (``mode="pair"``: ``val_fraction`` of the training pairs)."""
+    if not 0 <= fold < folds or folds < 2:
+        raise ConfigError(f"fold {fold} of {folds}: need 0 <= fold < folds and folds >= 2")
+    order = _id_order(index, rng)
+    if folds > len(order):
+        raise DataError(f"{folds} folds of {len(order)} labelled object(s): some fold would have no test object")
+    parts = np.array_split(np.arange(len(order)), folds)
+    test = [order[i] for i in parts[fold]]
+    start, end = int(parts[fold][0]), int(parts[fold][-1]) + 1
+    rest = order[end:] + order[:start]  # the ids after the test part, wrapping around
+    return _split_after_test(index, test, rest, val_fraction, mode, rng, f"fold {fold} of {folds}")
+
+
+def _id_order(index: PairIndex, rng: np.random.Generator | int) -> list[str]:
     ids = np.array(sorted(set(index.object_ids[k] for k in np.unique(index.object))), dtype=object)
-    order = _generator(rng).permutation(ids).tolist()
-    n_test = int(round(test_fraction * len(ids)))
-    n_val = int(round(val_fraction * len(ids))) if mode == "object" else 0
-    if n_test + n_val >= len(ids):
-        raise DataError(f"{len(ids)} labelled object(s): test_fraction {test_fraction} and "
-                        f"val_fraction {val_fraction} hold out {n_test} + {n_val}, leaving no "
-                        "training object; label more objects or lower the fractions")
-    test, val = set(order[:n_test]), set(order[n_test:n_test + n_val])
+    return _generator(rng).permutation(ids).tolist()
+
+
+def _split_after_test(index: PairIndex, test_ids: list[str], rest: list[str], val_fraction: float,
+                      mode: str, rng: np.random.Generator | int, what: str):
+    """(train, validation, test) given the test ids and the others in permutation order."""
+    _check_fraction(val_fraction)
+    n_val = int(round(val_fraction * (len(test_ids) + len(rest)))) if mode == "object" else 0
+    if n_val >= len(rest):
+        raise DataError(f"{len(test_ids) + len(rest)} labelled object(s): {what} holds out "
+                        f"{len(test_ids)} test and val_fraction {val_fraction} {n_val} validation "
+                        "object(s), leaving no training object; label more objects or lower the fractions")
+    test, val = set(test_ids), set(rest[:n_val])
 
     def rows_of(held: set) -> np.ndarray:
         key = np.array([o in held for o in index.object_ids], bool)
         return key[index.object] if len(index) else np.zeros(0, bool)
 
     test_mask, val_mask = rows_of(test), rows_of(val)
-    rest = index.subset(~test_mask & ~val_mask)
+    remaining = index.subset(~test_mask & ~val_mask)
     if mode == "pair":
-        train, val_idx = split_by_pair(rest, val_fraction, rng=rng)
+        train, val_idx = split_by_pair(remaining, val_fraction, rng=rng)
         return train, val_idx, index.subset(test_mask)
-    return rest, index.subset(val_mask), index.subset(test_mask)
+    return remaining, index.subset(val_mask), index.subset(test_mask)
 
 
 def split_document(train: PairIndex, val: PairIndex, test: PairIndex, **settings: Any) -> dict:

@@ -421,3 +421,29 @@ def test_selection_hands_are_blind_to_the_annotated_region(tiny_run, tmp_path):
     arrays, attrs = read_file(RunFolder(run).path(oid, "selection"), "selection")
     hands, _ = read_file(RunFolder(run).path(oid, "hands"), "hands")
     assert attrs["hands"] == "run" and arrays["pair_scores"].shape[1] == len(hands["vertices"])
+
+
+def test_cross_validation_selects_each_object_with_the_net_that_never_saw_it(tiny_run, tmp_path):
+    """`train --folds 3` on the three tiny objects: one net per fold; `select` and `evaluate`
+    take the folds map by default; every object is selected and scored by its own fold's net,
+    whose training and validation objects exclude it."""
+    run = tmp_path / "cv"
+    shutil.copytree(tiny_run, run, ignore=shutil.ignore_patterns("training", "selection.h5"))
+    res = invoke("--quiet", "train", "--run", str(run), "--folds", "3")
+    assert res.exit_code == 0, res.output
+    folds = json.loads((run / "training" / "folds" / "folds.json").read_text())
+    assert sorted(folds["test_objects"]) == sorted(RunFolder(run).units("labels"))
+    for e in folds["entries"]:
+        split = json.loads((run / "training" / "folds" / f"fold-{e['fold']}" / "split.json").read_text())
+        assert split["test_objects"] == e["test_objects"] and split["fold"] == [e["fold"], 3]
+        assert not set(e["test_objects"]) & (set(split["train_objects"]) | set(split["val_objects"]))
+    res = invoke("--quiet", "select", "--run", str(run), "--objects", ",".join(folds["test_objects"]))
+    assert res.exit_code == 0, res.output
+    for oid, k in folds["test_objects"].items():
+        _, attrs = read_file(RunFolder(run).path(oid, "selection"), "selection")
+        assert attrs["checkpoint"].endswith(f"fold-{k}/checkpoints/best.pt")
+    res = invoke("--quiet", "evaluate", "--run", str(run))
+    assert res.exit_code == 0, res.output
+    table = json.loads((run / "reports" / "table1.json").read_text())
+    assert sorted(table["settings"]["object_ids"]) == sorted(
+        o for o in folds["test_objects"] if read_file(RunFolder(run).path(o, "robot"), "robot")[0]["poses"].size)

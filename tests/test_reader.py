@@ -474,3 +474,22 @@ def test_three_way_split_is_disjoint_seeded_and_keeps_test_objects_apart():
     assert doc["test_objects"] == sorted(ids[2]) and doc["test_pairs"] == 15
     with pytest.raises(DataError, match="no training object"):
         split_three_way(_index_of(2), 0.5, 0.5, rng=0)  # one test, one validation, no training
+
+
+def test_cross_validation_folds_test_every_object_once():
+    from cograsp.errors import DataError
+    from cograsp.labelers.reader import split_fold
+
+    index = _index_of(10)
+    tested = []
+    for k in range(4):
+        train, val, test = split_fold(index, k, 4, 0.2, rng=5)
+        ids = [set(x.row_object_ids().tolist()) for x in (train, val, test)]
+        assert not (ids[0] & ids[1] or ids[0] & ids[2] or ids[1] & ids[2])
+        assert len(ids[1]) == 2 and len(ids[2]) in (2, 3) and len(ids[0]) == 10 - 2 - len(ids[2])
+        tested += sorted(ids[2])
+    assert sorted(tested) == sorted(index.object_ids)  # each object a test object exactly once
+    with pytest.raises(DataError, match="no test object"):
+        split_fold(_index_of(3), 0, 4, 0.2, rng=0)
+    with pytest.raises(ConfigError):
+        split_fold(index, 4, 4, rng=0)

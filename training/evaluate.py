@@ -44,6 +44,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -144,7 +145,7 @@ def _summary(values: list[np.ndarray]) -> dict[str, float]:
 
 def evaluate_table1(
     records: list[EvalObject],
-    model: torch.nn.Module,
+    model: torch.nn.Module | Mapping[str, torch.nn.Module],
     *,
     top: int = 1,
     rng: np.random.Generator,
@@ -165,6 +166,8 @@ def evaluate_table1(
         fresh hand) pair against the fresh median labels,
     ``settings`` : top, aggregate, variant, objects, hands per object, selection hands.
 
+    model : the pruning net, or {object id: net} (cross-validation: each object scored by the
+        net of the fold that held it out)
     variant : the score definitions (None: the paper's default :class:`LabelVariant`).
     """
     variant = LabelVariant() if variant is None else variant
@@ -184,21 +187,23 @@ def evaluate_table1(
     per_object = []
     net_probs, net_labels = [], []
     for r in records:
+        net = model[r.object_id] if isinstance(model, Mapping) else model
         M = len(r.gripper_points)
         sc = pair_scores(r.gripper_points, r.hand_points, r.gripper_approach, r.hand_approach,
                          variant=variant)  # fmt: skip
         _, _, labels = median_labels(sc.S_d, sc.S_a)
-        fresh_probs = score_pairs(model, r.object_points, r.gripper_points, r.hand_points,
+        fresh_probs = score_pairs(net, r.object_points, r.gripper_points, r.hand_points,
                                   batch=batch)  # fmt: skip
         net_probs.append(fresh_probs.ravel())
         net_labels.append(labels.ravel())
         # the released code's convention beside the paper's formula (the labels stay the paper's)
         S_a_abs = np.abs(np.asarray(r.gripper_approach, np.float64) @ np.asarray(r.hand_approach, np.float64).T)
 
-        def net_choice(hands: np.ndarray | None, r: EvalObject = r, fresh: np.ndarray = fresh_probs) -> np.ndarray:
+        def net_choice(hands: np.ndarray | None, r: EvalObject = r, fresh: np.ndarray = fresh_probs,
+                       net: torch.nn.Module = net) -> np.ndarray:
             """The network's top candidates against ``hands`` (None: the fresh hands)."""
             probs = fresh if hands is None else score_pairs(
-                model, r.object_points, r.gripper_points, hands, batch=batch)
+                net, r.object_points, r.gripper_points, hands, batch=batch)
             return top_indices(probs.mean(1) if aggregate == "mean" else probs.min(1), top)
 
         picks = {

@@ -49,11 +49,22 @@ def _balanced_rows(labels: np.ndarray, limit: int, rng: np.random.Generator) -> 
 
 
 def train_run(sources: list[Path], out_dir: Path, cfg: Config, *, objects=None,
-              device: str = "cpu", resume: bool = False, progress=None):
-    """Train the pruning net on labelled runs: split by object (or pair), subsample a balanced
-    training set of ``train.max_pairs`` pairs, validate on up to ``train.max_val_pairs``.
-    Writes checkpoints, metrics and curves to ``out_dir`` and the split to ``split.json``."""
-    from cograsp.labelers.reader import PairDataset, PairIndex, split_document, split_three_way
+              device: str = "cpu", resume: bool = False, progress=None,
+              fold: tuple[int, int] | None = None):
+    """Train the pruning net on labelled runs: split train / validation / test by object
+    (validation by pair with ``train.split = "pair"``), subsample a balanced training set of
+    ``train.max_pairs`` pairs, validate on up to ``train.max_val_pairs``. Writes checkpoints,
+    metrics and curves to ``out_dir`` and the split to ``split.json``.
+
+    fold : (k, K): the test objects are cross-validation fold k of K
+        (:func:`~cograsp.labelers.reader.split_fold`) instead of ``train.test_fraction``."""
+    from cograsp.labelers.reader import (
+        PairDataset,
+        PairIndex,
+        split_document,
+        split_fold,
+        split_three_way,
+    )
     from cograsp.training.train import train
 
     settings = train_settings(cfg)
@@ -62,16 +73,21 @@ def train_run(sources: list[Path], out_dir: Path, cfg: Config, *, objects=None,
         raise DataError(f"no labelled pairs in {', '.join(map(str, sources))}; run `cograsp label` first")
     rng = rng_for(cfg.run.seed, "train", "train/split")
     # test objects are never seen: not trained on, not used to choose the checkpoint
-    train_idx, val_idx, test_idx = split_three_way(index, settings.val_fraction, settings.test_fraction,
-                                                   mode=settings.split, rng=rng)
+    if fold is None:
+        train_idx, val_idx, test_idx = split_three_way(index, settings.val_fraction, settings.test_fraction,
+                                                       mode=settings.split, rng=rng)
+    else:
+        train_idx, val_idx, test_idx = split_fold(index, fold[0], fold[1], settings.val_fraction,
+                                                  mode=settings.split, rng=rng)
     train_idx = train_idx.subset(_balanced_rows(train_idx.label.astype(bool), cfg.train.max_pairs, rng))
     if len(val_idx) > cfg.train.max_val_pairs:
         val_idx = val_idx.subset(np.sort(rng.choice(len(val_idx), cfg.train.max_val_pairs, replace=False)))
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     doc = split_document(train_idx, val_idx, test_idx, split=settings.split,
-                         val_fraction=settings.val_fraction, test_fraction=settings.test_fraction,
-                         sources=[str(s) for s in sources])
+                         val_fraction=settings.val_fraction,
+                         test_fraction=settings.test_fraction if fold is None else None,
+                         fold=None if fold is None else list(fold), sources=[str(s) for s in sources])
     doc["train_positive_fraction"] = float(train_idx.label.mean()) if len(train_idx) else 0.0
     atomic_write_text(out_dir / SPLIT_FILE, json.dumps(doc, indent=2) + "\n")
 
@@ -82,6 +98,62 @@ def train_run(sources: list[Path], out_dir: Path, cfg: Config, *, objects=None,
 
     return train(ds(train_idx), ds(val_idx) if len(val_idx) else None, settings, out_dir,
                  device=device, resume=resume, progress=progress)
+
+
+FOLDS_FILE = "folds.json"
+
+
+def train_folds(sources: list[Path], out_dir: Path, cfg: Config, folds: int, *, objects=None,
+                device: str = "cpu", progress=None, on_fold=None) -> Path:
+    """Cross-validation: one net per fold (``out_dir/fold-k``), each never seeing its fold's
+    test objects, so over all folds every object is a test object once. A fold whose training
+    finished is kept (a rerun resumes the others). Writes ``out_dir/folds.json``, the
+    checkpoint map that ``select``, ``evaluate`` and ``evaluate picks`` take as
+    ``--checkpoint``, and returns its path.
+
+    on_fold : called with (k, folds) before each fold trains."""
+    from cograsp.training.train import epochs_done
+
+    out_dir = Path(out_dir)
+    entries = []
+    for k in range(folds):
+        fold_dir = out_dir / f"fold-{k}"
+        ckpt = fold_dir / "checkpoints" / "best.pt"
+        done = epochs_done(fold_dir / "checkpoints" / "last.pt")
+        if not (ckpt.is_file() and done >= cfg.train.epochs):
+            if on_fold is not None:
+                on_fold(k, folds)
+            train_run(sources, fold_dir, cfg, objects=objects, device=device, resume=done > 0,
+                      progress=progress, fold=(k, folds))
+        split = json.loads((fold_dir / SPLIT_FILE).read_text())
+        entries.append({"fold": k, "checkpoint": f"fold-{k}/checkpoints/best.pt",
+                        "test_objects": split["test_objects"], "val_objects": split["val_objects"],
+                        "train_objects": split["train_objects"]})
+    doc = {"folds": folds, "entries": entries,
+           "test_objects": {o: e["fold"] for e in entries for o in e["test_objects"]}}
+    atomic_write_text(out_dir / FOLDS_FILE, json.dumps(doc, indent=2) + "\n")
+    return out_dir / FOLDS_FILE
+
+
+def checkpoint_for(checkpoint: Path | str, object_id: str) -> Path:
+    """The checkpoint that may score ``object_id``: ``checkpoint`` itself, or with a
+    ``folds.json`` the net of the fold whose test objects hold it.
+
+    Raises
+    ------
+    DataError
+        ``object_id`` is a test object of no fold (every fold trained on it or chose its
+        checkpoint with it).
+    """
+    path = Path(checkpoint)
+    if path.suffix != ".json":
+        return path
+    doc = json.loads(path.read_text())
+    fold = doc["test_objects"].get(object_id)
+    if fold is None:
+        raise DataError(f"{object_id}: a test object of no fold in {path} (each fold trained on it "
+                        "or chose its checkpoint with it)")
+    return path.parent / doc["entries"][int(fold)]["checkpoint"]
 
 
 # -- selection stage ---------------------------------------------------------------------------
@@ -151,7 +223,7 @@ def select_stage(ctx: UnitContext) -> Product:
     from cograsp.training.train import load_model
 
     s = ctx.cfg.select
-    ckpt = Path(s.checkpoint) if s.checkpoint else None
+    ckpt = checkpoint_for(s.checkpoint, ctx.unit) if s.checkpoint else None
     if ckpt is None or not ckpt.is_file():
         raise DataError(f"select: checkpoint {s.checkpoint or '(none)'} not found; train first "
                         "(`cograsp train`) or pass --checkpoint")
@@ -202,10 +274,10 @@ def evaluate_run(run: RunFolder, checkpoint: Path, cfg: Config, *, objects: list
     objects = [o for o in objects if o in have]
     if not objects:
         raise DataError(f"{run.root}: none of the held-out objects has robot grasps and a completed cloud")
-    model = load_model(checkpoint)
+    models: dict[Path, Any] = {}  # one net per checkpoint (per fold with a folds.json)
     hand_model = HandModel.default()
     point_ids = hand_point_ids(hand_model, cfg.hands.n_points)
-    records = []
+    records, nets = [], {}
     for oid in objects:
         rec = ObjectRecord.load(run.path(oid, "object"))
         if _robot_count(run, oid) == 0:  # "no grasp fits": nothing to select from
@@ -232,9 +304,13 @@ def evaluate_run(run: RunFolder, checkpoint: Path, cfg: Config, *, objects: list
         records.append(dataclasses.replace(
             e, select_hand_points=blind.vertices[:, point_ids].astype(np.float32),
             oracle_region_hand_points=e.select_hand_points if region is not None else None))
+        ckpt = checkpoint_for(checkpoint, oid)
+        if ckpt not in models:
+            models[ckpt] = load_model(ckpt)
+        nets[oid] = models[ckpt]
     if not records:
         raise DataError("no test object could be evaluated (no robot grasps or no fresh hands)")
-    result = evaluate_table1(records, model, top=top, rng=rng_for(cfg.run.seed, "evaluate", "evaluate/random"))
+    result = evaluate_table1(records, nets, top=top, rng=rng_for(cfg.run.seed, "evaluate", "evaluate/random"))
     md, js = write_table1(result, run.reports)
     return md, js, result
 
@@ -259,6 +335,8 @@ def test_objects(checkpoint: Path) -> list[str]:
     DataError
         No split, a split written before test objects existed, or no test object.
     """
+    if Path(checkpoint).suffix == ".json":  # cross-validation: every fold's test objects
+        return sorted(json.loads(Path(checkpoint).read_text())["test_objects"])
     split, doc = split_of(checkpoint)
     if "test_objects" not in doc:
         raise DataError(f"{split}: written before the train/validation/test split (its held-out "
