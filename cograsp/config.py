@@ -142,6 +142,8 @@ class SelectConfig:
     top: int = opt(5, "robot grasps kept per object (g_f)", low=1)
     aggregate: str = opt("mean", "aggregate of a candidate's scores over the hands: mean or worst case (min)",
                          choices=("mean", "min"))
+    quality_share: float = opt(1.0, "share of the candidates, best robot-only quality first, that the net ranks "
+                                    "(1: all; the paper prunes a grasp detector's stable grasps)", low=0.01, high=1.0)
     hands: str = opt("blind", "hands the net selects against: blind (made without the object's annotated "
                               "grasp region, which is ground truth for scoring only) or run (the run's hands.h5, "
                               "made from the region: an oracle-region upper bound)", choices=("blind", "run"))

@@ -221,3 +221,24 @@ def test_oracle_region_row_uses_its_own_hands():
     row = res["per_object"][0]
     assert set(res["methods"]) == set(METHODS)
     assert side[row["cograsp"]["indices"][0]] < 0 < side[row["cograsp_oracle_region"]["indices"][0]]
+
+
+def test_quality_gate_keeps_the_best_share_and_selection_stays_inside_it():
+    from cograsp.training.select import gated_top, quality_gate
+
+    q = np.array([0.1, 0.9, 0.5, 0.9, 0.3])
+    assert quality_gate(q, 1.0).tolist() == [True] * 5
+    assert quality_gate(q, 0.4).tolist() == [False, True, False, True, False]  # ceil(2.0) = 2, ties to the lower row
+    assert quality_gate(q, 0.5).tolist() == [False, True, True, True, False]  # ceil(2.5) = 3
+    assert quality_gate(q, 0.01).sum() == 1
+    scores = np.array([0.99, 0.2, 0.7, 0.1, 0.95])
+    assert gated_top(scores, 2, None).tolist() == [0, 4]
+    assert gated_top(scores, 2, quality_gate(q, 0.5)).tolist() == [2, 1]
+    with pytest.raises(ConfigError):
+        quality_gate(q, 0.0)
+    obj, G, H, ag, ah = _scene(1, M=5)
+    net = CentroidDistance()
+    all_ = select_grasps(net, obj, G, H, top=5)
+    gated = select_grasps(net, obj, G, H, top=5, eligible=quality_gate(q, 0.5))
+    assert set(gated.indices.tolist()) == {1, 2, 3} and len(all_.indices) == 5
+    np.testing.assert_array_equal(gated.scores, all_.scores)  # every candidate still scored

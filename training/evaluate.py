@@ -54,7 +54,7 @@ import torch
 
 from cograsp.errors import ConfigError, DataError
 from cograsp.labelers.metrics import LabelVariant, median_labels, pair_scores
-from cograsp.training.select import AGGREGATES, score_pairs, top_indices
+from cograsp.training.select import AGGREGATES, gated_top, quality_gate, score_pairs, top_indices
 from cograsp.training.train import classification_metrics, json_safe
 
 METHODS = ("cograsp", "cograsp_oracle_region", "robot_centric", "random", "oracle")
@@ -152,6 +152,7 @@ def evaluate_table1(
     aggregate: str = "mean",
     batch: int = 128,
     variant: LabelVariant | None = None,
+    quality_share: float = 1.0,
 ) -> dict[str, Any]:
     """Table 1 of the held-out ``records`` (protocol in the module docstring).
 
@@ -169,6 +170,9 @@ def evaluate_table1(
     model : the pruning net, or {object id: net} (cross-validation: each object scored by the
         net of the fold that held it out)
     variant : the score definitions (None: the paper's default :class:`LabelVariant`).
+    quality_share : the CoGrasp rows rank only this share of the candidates, best robot-only
+        quality first (:func:`~cograsp.training.select.quality_gate`; the select stage's
+        ``select.quality_share``).
     """
     variant = LabelVariant() if variant is None else variant
     if aggregate not in AGGREGATES:
@@ -204,7 +208,8 @@ def evaluate_table1(
             """The network's top candidates against ``hands`` (None: the fresh hands)."""
             probs = fresh if hands is None else score_pairs(
                 net, r.object_points, r.gripper_points, hands, batch=batch)
-            return top_indices(probs.mean(1) if aggregate == "mean" else probs.min(1), top)
+            return gated_top(probs.mean(1) if aggregate == "mean" else probs.min(1), top,
+                             quality_gate(r.quality, quality_share))
 
         picks = {
             "cograsp": net_choice(r.select_hand_points),
@@ -237,6 +242,7 @@ def evaluate_table1(
         "settings": {
             "top": int(top),
             "aggregate": aggregate,
+            "quality_share": float(quality_share),
             "variant": variant.as_dict(),
             "objects": len(records),
             "hands_per_object": sorted({len(r.hand_points) for r in records}),
@@ -286,7 +292,8 @@ def write_table1(result: dict[str, Any], out_dir: Path) -> tuple[Path, Path]:
         "",
         f"{s['objects']} test object(s), {', '.join(map(str, s['hands_per_object']))} fresh hand "
         f"grasp(s) each, top {s['top']} grasp(s) per method, network aggregate "
-        f"`{s['aggregate']}`. Mean ± std over (object, selected grasp, fresh hand) pairs; S_d "
+        f"`{s['aggregate']}`, CoGrasp ranking the best {s.get('quality_share', 1.0):.0%} of the candidates "
+        "by robot-only quality. Mean ± std over (object, selected grasp, fresh hand) pairs; S_d "
         "and S_n in metres. Higher is better. S_a is the paper's formula −(a_g·a_h) (random "
         "directions: 0.00 ± 0.58); |a_g·a_h| is the authors' released code, which the paper's "
         "numbers fit (random directions: 0.50 ± 0.29).",

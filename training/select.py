@@ -13,6 +13,7 @@ table); a pose that fails it keeps its original, already collision-free, value.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -111,6 +112,26 @@ def top_indices(scores: np.ndarray, top: int) -> np.ndarray:
     return order[: int(top)].astype(np.int64)
 
 
+def quality_gate(quality: np.ndarray, share: float) -> np.ndarray:
+    """(M,) bool: the ``ceil(share * M)`` candidates of best robot-only ``quality`` (at least
+    one; ties to the lower row). The paper prunes the stable grasps of a grasp detector; with
+    ``share < 1`` the net ranks only the better-quality candidates instead of all of them."""
+    if not 0.0 < share <= 1.0:
+        raise ConfigError(f"quality share must be in (0, 1], got {share}")
+    q = np.asarray(quality, np.float64)
+    keep = np.zeros(len(q), bool)
+    keep[np.argsort(-q, kind="stable")[: max(1, math.ceil(share * len(q)))]] = True
+    return keep
+
+
+def gated_top(scores: np.ndarray, top: int, eligible: np.ndarray | None) -> np.ndarray:
+    """:func:`top_indices` among the ``eligible`` rows only (None: all)."""
+    if eligible is None:
+        return top_indices(scores, top)
+    rows = np.flatnonzero(eligible)
+    return rows[top_indices(np.asarray(scores)[rows], top)].astype(np.int64)
+
+
 def select_grasps(
     model: torch.nn.Module,
     object_points,
@@ -120,19 +141,21 @@ def select_grasps(
     top: int = 1,
     aggregate: str = "mean",
     batch: int = DEFAULT_BATCH,
+    eligible: np.ndarray | None = None,
 ) -> Selection:
     """Keep the ``top`` robot candidates the network finds most compatible with the hands.
 
     object_points (Pc, 3), robot_gripper_points (M, Pg, 3), hand_points (N, Ph, 3): float,
     object frame, metres; ``hand_points`` are the predicted human grasps of the object.
-    top : grasps to keep (``P = min(top, M)``); aggregate : "mean" or "min" over hands;
-    batch : pairs per forward pass.
+    top : grasps to keep (``P = min(top, #eligible)``); aggregate : "mean" or "min" over hands;
+    batch : pairs per forward pass; eligible : (M,) bool, the candidates the net may keep
+    (e.g. :func:`quality_gate`; None: all). ``scores`` still covers every candidate.
     """
     if aggregate not in AGGREGATES:
         raise ConfigError(f"aggregate must be one of {', '.join(AGGREGATES)}, got {aggregate!r}")
     ps = score_pairs(model, object_points, robot_gripper_points, hand_points, batch=batch)
     scores = aggregate_scores(ps, aggregate)
-    return Selection(top_indices(scores, top), scores, ps, aggregate)
+    return Selection(gated_top(scores, top, eligible), scores, ps, aggregate)
 
 
 # ---------------------------------------------------------------------------------------------

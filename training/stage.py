@@ -219,7 +219,7 @@ def select_stage(ctx: UnitContext) -> Product:
     import torch
 
     from cograsp.store import sha256_file
-    from cograsp.training.select import select_grasps
+    from cograsp.training.select import quality_gate, select_grasps
     from cograsp.training.train import load_model
 
     s = ctx.cfg.select
@@ -236,7 +236,8 @@ def select_stage(ctx: UnitContext) -> Product:
     else:
         torch.manual_seed(0)
         model = load_model(ckpt)
-        sel = select_grasps(model, points, g, h, top=min(s.top, m), aggregate=s.aggregate)
+        sel = select_grasps(model, points, g, h, top=min(s.top, m), aggregate=s.aggregate,
+                            eligible=quality_gate(robot["quality"], s.quality_share))
         indices = np.asarray(sel.indices, np.int64)
         scores = np.asarray(sel.scores, np.float32)
         pair_scores = np.asarray(sel.pair_scores, np.float32)
@@ -310,7 +311,8 @@ def evaluate_run(run: RunFolder, checkpoint: Path, cfg: Config, *, objects: list
         nets[oid] = models[ckpt]
     if not records:
         raise DataError("no test object could be evaluated (no robot grasps or no fresh hands)")
-    result = evaluate_table1(records, nets, top=top, rng=rng_for(cfg.run.seed, "evaluate", "evaluate/random"))
+    result = evaluate_table1(records, nets, top=top, rng=rng_for(cfg.run.seed, "evaluate", "evaluate/random"),
+                             aggregate=cfg.select.aggregate, quality_share=cfg.select.quality_share)
     md, js = write_table1(result, run.reports)
     return md, js, result
 
