@@ -18,8 +18,8 @@ hand):
 
 Yaw about the world vertical and a shift on the table change neither gravity nor the contact
 with the table, so the dynamics runs once per grasp (object in its resting pose) and its
-outcome is shared by all trials; with ``execution_noise`` it runs per trial on a perturbed
-grasp instead. ``docs/picks.md`` gives the reasons for every number.
+outcome is shared by all trials; with ``execution_noise`` (on by default) it runs per trial
+on a perturbed grasp instead. ``docs/picks.md`` gives the reasons for every number.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ import math
 import tempfile
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -96,6 +96,11 @@ RIGHT_LINKS = ("right_inner_finger", "right_inner_finger_pad")
 PAD_LINKS = ("left_inner_finger_pad", "right_inner_finger_pad")
 FAILURE_TYPES = ("none", "unreachable", "table collision", "hand contact", "drop")
 DEFAULT_TRIALS = 3
+# Execution noise of a pick, uniform +- per axis on the grasp pose (metres; radians of each
+# rotation-vector component, |rotation| <= 3 deg): the noise the calibration's good grasps were
+# drawn with, so every trial is its own simulation and the calibrated accuracy still holds
+# (docs/picks.md, "Execution noise"); the default of check.execution_noise too.
+DEFAULT_EXECUTION_NOISE = (0.002, 0.03)
 
 
 def _steps(seconds: float) -> int:
@@ -728,6 +733,25 @@ class PickResults:
         "world_from_robot",
         "base_from_tool0",
     )
+    # arrays whose first axis is the grasp (the others are per trial)
+    _PER_GRASP = (
+        "reachable",
+        "table_free",
+        "hand_contact",
+        "region_clear",
+        "region_free",
+        "simulated",
+        "stable",
+        "slip_mm",
+        "displacement_mm",
+        "lift_m",
+        "failure",
+        "joints",
+        "poses",
+        "openings",
+        "object_from_tool0",
+        "base_from_tool0",
+    )
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -739,12 +763,31 @@ class PickResults:
         """(m, T) bool: no failure of any type."""
         return self.failure == 0
 
+    @property
+    def both(self) -> np.ndarray:
+        """(m, T) bool: the paper's Table-2 success, *stable and leaves the human grabbing
+        portion free*: the pick went through (reachable, clear of the table and the hand), the
+        grasp held, and the gripper leaves the region free."""
+        return (self.failure == 0) & self.stable & self.region_free
+
+    @property
+    def noisy(self) -> bool:
+        """The check ran with execution noise: every (grasp, trial) is its own simulation."""
+        return any(float(x) > 0 for x in self.params.get("execution_noise", [0.0, 0.0]))
+
+    def subset(self, rows: Sequence[int] | np.ndarray) -> PickResults:
+        """These grasps (rows, in this order) with all their trials; the trials are unchanged."""
+        rows = np.asarray(rows, np.int64).reshape(-1)
+        if rows.size and (rows.min() < 0 or rows.max() >= self.shape[0]):
+            raise ConfigError(f"{self.object_id}: rows {rows.tolist()} outside 0..{self.shape[0] - 1}")
+        picked = {name: np.asarray(getattr(self, name))[rows] for name in self._PER_GRASP}
+        return replace(self, **picked)
+
     def stable_samples(self) -> np.ndarray:
         """Independent stability outcomes, for rates and their intervals: one per simulated
         (grasp, trial) when the check ran with execution noise, else one per simulated grasp
         (its trials share one simulation, so counting each would overstate the sample)."""
-        noise = self.params.get("execution_noise", [0.0, 0.0])
-        if any(float(x) > 0 for x in noise):
+        if self.noisy:
             return self.stable[self.simulated]
         sim = self.simulated.any(axis=1)
         return self.stable[sim, np.argmax(self.simulated[sim], axis=1)]
@@ -892,7 +935,7 @@ def check_picks(
     placement: Placement | None = None,
     region_threshold_m: float = REGION_THRESHOLD_M,
     dynamics: str = "all",
-    execution_noise: tuple[float, float] = (0.0, 0.0),
+    execution_noise: tuple[float, float] = DEFAULT_EXECUTION_NOISE,
     gui: bool = False,
 ) -> PickResults:
     """Simulated UR5e pick checks of one object's robot grasps.
@@ -919,7 +962,9 @@ def check_picks(
         Which grasps the free-gripper dynamics simulates: every grasp; those reachable
         without table collision in some trial; none (kinematics and region only).
     execution_noise : (metres, radians)
-        ± uniform grasp-pose noise per trial; (0, 0) runs the dynamics once per grasp.
+        ± uniform grasp-pose noise per trial and axis (translation of the gripper, rotation
+        vector), default ``DEFAULT_EXECUTION_NOISE``: every (grasp, trial) is then its own
+        simulation; (0, 0) runs the dynamics once per grasp and the trials share it.
     gui : bool
         Show the dynamics in a PyBullet GUI window in real time (for watching one pick).
 
@@ -1137,14 +1182,17 @@ def summarise_picks(
 ) -> dict[str, Any]:
     """Table-2 rates per object, per category and overall, with 95% Wilson intervals.
 
-    Each pick (grasp x trial) counts once. ``region_free`` is *leaves the human grabbing
-    portion*; ``stable`` is *stability*, over :meth:`PickResults.stable_samples` (one per
-    simulated grasp unless the check ran with execution noise); ``success`` is the whole
-    pick (no failure of any type).
+    ``region_free`` is *leaves the human grabbing portion* and ``both`` the paper's success,
+    *stable and leaves the portion free* (:attr:`PickResults.both`); each counts every pick
+    (grasp x trial). ``stable`` is *stability*, over :meth:`PickResults.stable_samples`: one
+    sample per simulation, i.e. per pick when the check ran with execution noise, per grasp
+    without. ``success`` is the whole pick (no failure of any type).
 
     categories : object id -> one of ``cograsp.records.CATEGORIES``.
     Returns {"objects": {id: {...}}, "categories": {name: {...}}, "overall": {...}}, each
-    entry {"region_free": rate, "stable": rate, "success": rate, "picks": n}.
+    entry {"region_free": rate, "stable": rate, "both": rate, "success": rate, "picks": n,
+    "simulations": n, "grasps": n, "without_noise": [ids checked without execution noise]};
+    a rate is {"successes", "n", "rate", "ci95": [low, high]}.
     """
     missing = sorted(set(results_by_object) - set(categories))
     unknown = sorted({c for c in categories.values() if c not in CATEGORIES})
@@ -1166,8 +1214,12 @@ def summarise_picks(
         return {
             "region_free": _rate(cat("region_free")),
             "stable": _rate(stable),
+            "both": _rate(cat("both")),
             "success": _rate(cat("failure") == 0),
             "picks": int(cat("failure").size),
+            "simulations": int(stable.size),
+            "grasps": int(sum(r.shape[0] for r in results)),
+            "without_noise": sorted(r.object_id for r in results if not r.noisy),
         }
 
     out: dict[str, Any] = {"objects": {}, "categories": {}, "overall": {}}
@@ -1180,6 +1232,48 @@ def summarise_picks(
     return out
 
 
+BOUND_METHODS = ("random", "candidates", "oracle")
+
+
+def bound_rows(
+    candidates: Mapping[str, PickResults], sizes: Mapping[str, int]
+) -> tuple[dict[str, dict[str, PickResults]], list[str]]:
+    """The random, candidates and oracle rows of Table 2 from one run's checked candidates.
+
+    candidates : object id -> the pick checks of K robot candidates (``picks_candidates.h5``),
+        rows in the seeded random order they were drawn in
+    sizes : object id -> P, how many grasps the selection keeps (objects with P = 0 are
+        skipped: nothing was selected, nothing is compared)
+
+    Per object: *random* is the first P rows (a uniform random choice of P candidates);
+    *candidates* all K rows (the share of robot candidates that pass); *oracle* the P rows
+    with the highest rate of :attr:`PickResults.both` over their trials (ties: the earlier
+    row), chosen knowing the outcome it is scored on — an optimistic upper bound on any
+    selection of P of these K candidates. Per object, oracle >= random and oracle >=
+    candidates. Returns ({"random" | "candidates" | "oracle": {id: PickResults}}, the ids
+    where no checked candidate passes both in any trial).
+    """
+    problems = [f"{o}: no candidate checks" for o in sorted(sizes) if sizes[o] > 0 and o not in candidates]
+    problems += [f"{o}: P = {sizes[o]} exceeds the {candidates[o].shape[0]} checked candidates"
+                 for o in sorted(sizes) if o in candidates and sizes[o] > candidates[o].shape[0]]
+    if problems:
+        raise ConfigError("bound_rows: " + "; ".join(problems))
+    rows: dict[str, dict[str, PickResults]] = {m: {} for m in BOUND_METHODS}
+    none_pass = []
+    for oid in sorted(sizes):
+        p = int(sizes[oid])
+        if p <= 0:
+            continue
+        r = candidates[oid]
+        best = np.argsort(-r.both.mean(axis=1), kind="stable")[:p]
+        rows["random"][oid] = r.subset(np.arange(p))
+        rows["candidates"][oid] = r
+        rows["oracle"][oid] = r.subset(np.sort(best))
+        if not r.both.any():
+            none_pass.append(oid)
+    return rows, none_pass
+
+
 def _pct(rate: Mapping[str, Any]) -> str:
     if not rate["n"]:
         return "–"
@@ -1187,20 +1281,49 @@ def _pct(rate: Mapping[str, Any]) -> str:
     return f"{100 * rate['rate']:.1f} [{100 * low:.1f}, {100 * high:.1f}]"
 
 
+METHOD_LABELS = {
+    "cograsp": "CoGrasp",
+    "robot-centric": "robot-centric",
+    "random": "random (P of the candidates)",
+    "candidates": "candidates (all K checked; bound)",
+    "oracle": "oracle (best P of K, chosen knowing the outcome; upper bound)",
+}
+
+COUNTING = (
+    "A pick is one grasp in one trial (object yaw and shift, robot placement, human hand and, "
+    "with execution noise, a perturbed grasp pose). *Leaves* (the human grabbing portion free) "
+    "and *both* (the paper's success: the pick goes through, clear of table and hand, the grasp "
+    "holds, and it leaves the portion free) count every pick. *Stable* counts simulations: with "
+    "execution noise every (grasp, trial) is its own simulation and counts once; without, a "
+    "grasp's trials share one simulation, which counts once. Percent with 95% Wilson score "
+    "intervals in brackets. P is the number of grasps the selection keeps per object; K the "
+    "robot candidates checked per object for the random, candidates and oracle rows (a seeded "
+    "random subset, all when there are fewer), under the same trials as CoGrasp and the baseline."
+)
+
+
 def write_table2(
     summary: Mapping[str, Mapping[str, Any]],
     out_dir: Path,
     methods: Sequence[str] = ("cograsp", "robot-centric"),
     unchecked: Mapping[str, str] | None = None,
+    *,
+    objects: Sequence[str] | None = None,
+    no_passing: Mapping[str, str] | None = None,
+    notes: Sequence[str] = (),
 ) -> tuple[Path, Path]:
     """Write the paper's Table 2 as ``table2.md`` and ``table2.json`` in ``out_dir``.
 
     summary : method name -> :func:`summarise_picks` output
-    methods : column order (each must be a key of ``summary``)
-    unchecked : object id -> why it has no picks (e.g. no grasp fits), listed after the tables
-    Rows: the four categories and the overall mean, then one table per object; per method two
-    columns, *leaves human grabbing portion* and *stability*, as percentages with 95% Wilson
-    intervals. Returns (markdown path, json path).
+    methods : row order (each a key of ``summary``); labels from ``METHOD_LABELS``
+    unchecked : object id -> why it has no picks (e.g. no grasp fits), listed
+    objects : the objects the report was asked for (default: every object in ``summary``),
+        listed in both files
+    no_passing : object id -> description, objects where no checked candidate passes *both*
+    notes : further lines for the markdown (and the json's ``notes``)
+    Tables: overall (one row per method), per category and per object (one row per method
+    each); columns *leaves human grabbing portion*, *stable*, *both* and the sample counts.
+    Returns (markdown path, json path).
     """
     missing = [m for m in methods if m not in summary]
     if missing or not methods:
@@ -1209,60 +1332,131 @@ def write_table2(
         )
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    head = (
-        "| category | "
-        + " | ".join(
-            f"{m}: leaves human grabbing portion (%) | {m}: stability (%)" for m in methods
-        )
-        + " |"
-    )
-    lines = [
-        "# Table 2: pick checks",
-        "",
-        "Percent of picks (grasp x trial), 95% Wilson score intervals in brackets. Stability "
-        "counts each simulated grasp once when its trials share one simulation (no execution "
-        "noise).",
-        "",
-        head,
-        "|" + "---|" * (1 + 2 * len(methods)),
-    ]
-    rows = [(c, lambda s, c=c: s["categories"][c]) for c in CATEGORIES]
-    rows.append(("overall", lambda s: s["overall"]))
-    table = {}
-    for name, get in rows:
-        cells, table[name] = [], {}
-        for m in methods:
-            e = get(summary[m])
-            cells += [_pct(e["region_free"]), _pct(e["stable"])]
-            table[name][m] = {
-                "region_free": e["region_free"],
-                "stable": e["stable"],
-                "picks": e["picks"],
-            }
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     by_method = {m: summary[m].get("objects", {}) for m in methods}
-    objects = sorted({o for entries in by_method.values() for o in entries})
+    checked = sorted({o for entries in by_method.values() for o in entries})
+    used = list(objects) if objects is not None else sorted({*checked, *(unchecked or {})})
+    columns = ("leaves human grabbing portion (%)", "stable (%)",
+               "both: stable and leaves it free (%)", "picks", "simulations")
+
+    def cells(e: Mapping[str, Any]) -> list[str]:
+        return [_pct(e["region_free"]), _pct(e["stable"]), _pct(e["both"]),
+                str(e["picks"]), str(e["simulations"])]
+
+    def record(e: Mapping[str, Any]) -> dict[str, Any]:
+        return {k: e[k] for k in ("region_free", "stable", "both", "picks", "simulations", "grasps")}
+
+    label = {m: METHOD_LABELS.get(m, m) for m in methods}
+    lines = ["# Table 2: pick checks", "",
+             f"Objects ({len(used)}): " + ", ".join(used), "", COUNTING, ""]
+    lines += [f"* {n}" for n in notes]
+    if notes:
+        lines.append("")
+    lines += ["## Overall", "", "| method | " + " | ".join(columns) + " |",
+              "|" + "---|" * (1 + len(columns))]
+    table: dict[str, dict[str, Any]] = {"overall": {}}
+    for m in methods:
+        e = summary[m]["overall"]
+        lines.append(f"| {label[m]} | " + " | ".join(cells(e)) + " |")
+        table["overall"][m] = record(e)
+    lines += ["", "## Per category", "", "| category | method | " + " | ".join(columns) + " |",
+              "|" + "---|" * (2 + len(columns))]
+    for c in CATEGORIES:
+        table[c] = {}
+        for m in methods:
+            e = summary[m]["categories"][c]
+            table[c][m] = record(e)
+            if e["picks"]:
+                lines.append(f"| {c} | {label[m]} | " + " | ".join(cells(e)) + " |")
     per_object: dict[str, dict[str, Any]] = {}
-    if objects:
-        lines += ["", "## Per object", "", head.replace("| category |", "| object (category) |", 1),
-                  "|" + "---|" * (1 + 2 * len(methods))]
-        for oid in objects:
-            cells, per_object[oid] = [], {}
+    if checked:
+        lines += ["", "## Per object", "", "| object (category) | method | " + " | ".join(columns) + " |",
+                  "|" + "---|" * (2 + len(columns))]
+        for oid in checked:
+            per_object[oid] = {}
             category = next(e[oid]["category"] for e in by_method.values() if oid in e)
             for m in methods:
                 e = by_method[m].get(oid)
                 if e is None:
-                    cells += ["–", "–"]
+                    lines.append(f"| {oid} ({category}) | {label[m]} | " + " | ".join(["–"] * len(columns)) + " |")
                     continue
-                cells += [_pct(e["region_free"]), _pct(e["stable"])]
-                per_object[oid][m] = {"region_free": e["region_free"], "stable": e["stable"],
-                                      "picks": e["picks"]}
-            lines.append(f"| {oid} ({category}) | " + " | ".join(cells) + " |")
+                lines.append(f"| {oid} ({category}) | {label[m]} | " + " | ".join(cells(e)) + " |")
+                per_object[oid][m] = record(e)
+            per_object[oid]["category"] = category
+    if no_passing:
+        lines += ["", "No checked candidate passes both: "
+                  + "; ".join(f"{o} ({why})" for o, why in sorted(no_passing.items()))]
     if unchecked:
         lines += ["", "Not checked: " + "; ".join(f"{o} ({why})" for o, why in sorted(unchecked.items()))]
     md, js = out_dir / "table2.md", out_dir / "table2.json"
     md.write_text("\n".join(lines) + "\n")
-    doc = {"methods": list(methods), "rows": table, "objects": per_object,
-           "unchecked": dict(unchecked or {})}
+    doc = {"object_ids": used, "methods": list(methods), "labels": label, "counting": COUNTING,
+           "rows": table, "objects": per_object, "unchecked": dict(unchecked or {}),
+           "no_passing_candidate": dict(no_passing or {}), "notes": list(notes)}
     js.write_text(json.dumps(doc, indent=2, default=float) + "\n")
     return md, js
+
+
+TRIAL_ARRAYS = ("object_yaw", "object_offset", "base_distance", "base_azimuth", "hand_index")
+
+
+def same_trials(a: PickResults, b: PickResults) -> bool:
+    """Two checks of one object met the same trials (object and robot placements, hands)."""
+    return all(np.array_equal(getattr(a, n), getattr(b, n)) for n in TRIAL_ARRAYS)
+
+
+def table2(
+    results: Mapping[str, Mapping[str, PickResults]],
+    categories: Mapping[str, str],
+    out_dir: Path,
+    *,
+    candidates: Mapping[str, PickResults] | None = None,
+    unchecked: Mapping[str, str] | None = None,
+    objects: Sequence[str] | None = None,
+) -> tuple[Path, Path, dict[str, Any]]:
+    """Table 2 from pick checks: summaries, the random and bound rows, the notes, the files.
+
+    results : method ("cograsp", "robot-centric") -> object id -> PickResults; every method
+        has the same objects, checked under the same trials
+    categories : object id -> category (the objects reported, all with grasps)
+    candidates : object id -> the checks of K robot candidates (``picks_candidates.h5``);
+        the random / candidates / oracle rows need one for every object (else a note says so)
+    unchecked : object id -> why it has no picks; objects : every object asked for (listed)
+    Returns (table2.md, table2.json, {method: :func:`summarise_picks` output}).
+    """
+    first = next(iter(results))
+    problems = []
+    for m, by_object in results.items():
+        if set(by_object) != set(categories):
+            problems.append(f"{m}: objects {sorted(by_object)} differ from {sorted(categories)}")
+            continue
+        problems += [f"{o}: {m} and {first} were checked under different trials"
+                     for o in sorted(by_object) if not same_trials(by_object[o], results[first][o])]
+    candidates = dict(candidates or {})
+    problems += [f"{o}: the candidates and {first} were checked under different trials"
+                 for o in sorted(candidates) if o in categories
+                 and not same_trials(candidates[o], results[first][o])]
+    if problems:
+        raise ConfigError("table2: " + "; ".join(problems))
+    summary = {m: summarise_picks(r, categories) for m, r in results.items()}
+    methods, notes, no_passing = list(results), [], {}
+    without = [o for o in sorted(categories) if o not in candidates]
+    if without:
+        notes.append("No random, candidates or oracle rows: no candidate checks (picks_candidates.h5) "
+                     f"for {', '.join(without)}; `cograsp check` adds them.")
+    else:
+        sizes = {o: results[first][o].shape[0] for o in categories}
+        rows, none_pass = bound_rows({o: candidates[o] for o in categories}, sizes)
+        for m in BOUND_METHODS:
+            summary[m] = summarise_picks(rows[m], categories)
+        methods += list(BOUND_METHODS)
+        no_passing = {o: f"{candidates[o].shape[0]} candidates x {candidates[o].shape[1]} trials"
+                      for o in none_pass}
+    noiseless = sorted({o for m in methods for o in summary[m]["overall"]["without_noise"]})
+    if noiseless:
+        notes.append("Checked without execution noise: " + ", ".join(noiseless) + ". Their trials "
+                     "share one simulation per grasp, so intervals over their picks (leaves, both) "
+                     "treat shared dynamics as independent samples and are too narrow.")
+    md, js = write_table2(summary, out_dir, methods, unchecked=unchecked,
+                          objects=list(objects) if objects is not None else None,
+                          no_passing=no_passing, notes=notes)
+    return md, js, summary

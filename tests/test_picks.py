@@ -141,7 +141,10 @@ def test_check_picks_invariants_and_determinism(hammer, hammer_grasps):
     poses, openings = hammer_grasps
     hand = trimesh.creation.box(extents=(0.09, 0.03, 0.08))
     hands = (np.stack([hand.vertices + [0.12, 0, 0.02], hand.vertices + [5.0, 0, 0]]), hand.faces)
-    res = picks.check_picks(hammer, poses, openings, hands, np.random.default_rng(3), trials=2)
+    # without execution noise (the default is on): the dynamics is shared by the trials
+    quiet = (0.0, 0.0)
+    res = picks.check_picks(hammer, poses, openings, hands, np.random.default_rng(3), trials=2,
+                            execution_noise=quiet)
     m, t = len(poses), 2
     assert res.shape == (m, t)
     assert res.region_clear.shape == (m,) and res.joints.shape == (m, t, 6)
@@ -173,15 +176,28 @@ def test_check_picks_invariants_and_determinism(hammer, hammer_grasps):
     for t in range(2):  # the same grasp on the object moved by the trial's yaw and shift
         obj = picks._yaw_about(hammer.world_from_object, res.object_yaw[t], res.object_offset[t])
         assert np.allclose(world_tool0[:, t], obj @ res.object_from_tool0, atol=1e-9)
-    again = picks.check_picks(hammer, poses, openings, hands, np.random.default_rng(3), trials=2)
+    again = picks.check_picks(hammer, poses, openings, hands, np.random.default_rng(3), trials=2,
+                              execution_noise=quiet)
     for name in picks.PickResults._ARRAYS:
         assert np.array_equal(getattr(res, name), getattr(again, name), equal_nan=True), name
     # a pick's dynamics do not depend on the picks simulated before it
     alone = picks.check_picks(
-        hammer, poses[2:3], openings[2:3], None, np.random.default_rng(3), trials=1
+        hammer, poses[2:3], openings[2:3], None, np.random.default_rng(3), trials=1,
+        execution_noise=quiet,
     )
     assert alone.stable[0, 0] == res.stable[2, 0]
     assert math.isclose(alone.slip_mm[0, 0], res.slip_mm[2, 0], abs_tol=1e-9)
+
+
+def test_execution_noise_by_default_simulates_every_trial(hammer, hammer_grasps):
+    """The default check perturbs each (grasp, trial) and simulates it: stability then has one
+    sample per pick, and the trials are distinct simulations (their slips differ)."""
+    poses, openings = hammer_grasps
+    res = picks.check_picks(hammer, poses[:1], openings[:1], None, np.random.default_rng(4), trials=3)
+    assert res.params["execution_noise"] == list(picks.DEFAULT_EXECUTION_NOISE) and res.noisy
+    assert res.simulated.all() and res.stable_samples().size == 3
+    assert res.seconds["simulated_picks"] == 3
+    assert len(set(np.round(res.slip_mm[0], 9).tolist())) == 3
 
 
 def test_far_grasp_is_unreachable(hammer, hammer_grasps):
@@ -280,7 +296,8 @@ def test_summary_and_table2(tmp_path):
     text = md.read_text()
     assert "tools" in text and "50.0 [" in text and "leaves human grabbing portion" in text
     # one row per object: a's 4 picks, 1 region-free (25%), 3 stable (75%)
-    assert "| a (tools) | 25.0 [" in text and "| 75.0 [" in text and "| c (household) |" in text
+    assert "| a (tools) | CoGrasp | 25.0 [" in text and "| 75.0 [" in text
+    assert "| c (household) | CoGrasp |" in text and "Objects (4): a, b, c, d" in text
     assert "Not checked: d (no grasp fits)" in text
     data = json.loads(js.read_text())
     assert data["rows"]["tools"]["cograsp"]["stable"]["rate"] == 0.5
