@@ -553,16 +553,44 @@ def evaluate(
 
 @evaluate_app.command("picks")
 @handle_errors
-def evaluate_picks(run: RunOpt) -> None:
-    """Table 2 in simulation: per object and category, success rates for 'leaves human
-    grabbing portion' and stability with 95% confidence intervals, CoGrasp beside the
-    robot-centric baseline; writes <run>/reports/table2.md and .json."""
+def evaluate_picks(
+    run: RunOpt,
+    objects: Annotated[str | None, typer.Option(
+        "--objects", help="comma-separated object ids or globs to report (default: every checked object)")] = None,
+) -> None:
+    """Table 2 in simulation: per object, category and overall, 'leaves human grabbing
+    portion', stability and both (the paper's success) with 95% Wilson intervals, for CoGrasp,
+    the robot-centric baseline, a random selection and the candidates / oracle bounds; writes
+    <run>/reports/table2.md and .json, which list the objects used."""
     from cograsp.labelers.check_stage import picks_report
 
-    md, _, _ = picks_report(RunFolder(run))
+    folder = RunFolder(run)
+    md, _, _ = picks_report(folder, objects=_report_objects(folder, objects))
     if not _state["quiet"]:
         out.print(md.read_text(), highlight=False)
         out.print(f"wrote {md}")
+
+
+def _report_objects(folder: RunFolder, objects: str | None) -> list[str] | None:
+    """``--objects`` of `evaluate picks`: ids as given (a missing one is an error in the report),
+    globs expanded over the run's checked objects."""
+    import fnmatch
+
+    if objects is None:
+        return None
+    ids: list[str] = []
+    for term in (t.strip() for t in objects.split(",") if t.strip()):
+        if any(ch in term for ch in "*?["):
+            matched = [u for u in folder.units("picks") if fnmatch.fnmatch(u, term)]
+            if not matched:
+                raise CograspError(f"{folder.root}: --objects {term!r} matches no checked object")
+            ids += matched
+        else:
+            ids.append(term)
+    return list(dict.fromkeys(ids))
+
+
+CHECK_STAGES = ["check", "check-baseline", "check-candidates"]
 
 
 @app.command()
@@ -572,6 +600,8 @@ def check(
     set_: SetOpt = None, force: ForceOpt = False, executor: ExecutorOpt = None,
     workers: WorkersOpt = None, fail_fast: FailFastOpt = False, seed: SeedOpt = None,
     trials: Annotated[int | None, typer.Option("--trials", help="trials per grasp (yaw, position, robot placement, hand)")] = None,
+    candidates: Annotated[int | None, typer.Option(
+        "--candidates", help="random robot candidates per object checked for Table 2's random and bound rows")] = None,
     catalog: CatalogOpt = None,
     gui: Annotated[bool, typer.Option("--gui", help="watch one pick in PyBullet's window (the first --objects object, "
                                                       "grasp --grasp); writes nothing")] = False,
@@ -580,14 +610,16 @@ def check(
 ) -> None:
     """Simulated UR5e pick checks (analytic IK, static collisions with table and hand, a
     free-floating 2F-85 lifting and shaking the object) of the selected grasps and of the
-    robot-centric baseline: objects/<id>/picks.h5 and picks_baseline.h5 (needs `cograsp select`;
-    default objects: those with a selection). Each pick also records the grasp as a UR5e tool0 pose (object_from_tool0, base_from_tool0)."""
+    robot-centric baseline, and of K random robot candidates per object (Table 2's random and
+    bound rows): objects/<id>/picks.h5, picks_baseline.h5 and picks_candidates.h5 (needs
+    `cograsp select`; default objects: those with a selection). Each pick also records the grasp
+    as a UR5e tool0 pose (object_from_tool0, base_from_tool0)."""
     _use_catalog(catalog)
     if gui:
         _watch_pick(run, objects, grasp, baseline)
         return
     objects = _objects_in_run(run, objects, "selection", "cograsp select")
-    explicit: dict[str, dict[str, Any]] = {"check": {"trials": trials}}
+    explicit: dict[str, dict[str, Any]] = {"check": {"trials": trials, "candidates": candidates}}
     saved = RunFolder(run).load_config()
     if saved is None or not saved.select.checkpoint:
         # objects named with --objects may still need a selection: the run's own net makes it
@@ -595,7 +627,7 @@ def check(
         default = run / "training" / "checkpoints" / "best.pt"
         if default.is_file():
             explicit["select"] = {"checkpoint": str(default.resolve())}
-    _stage_command(["check", "check-baseline"], run, objects, preset, config, set_, force,
+    _stage_command(CHECK_STAGES, run, objects, preset, config, set_, force,
                    executor, workers, fail_fast, seed, explicit)
 
 
@@ -706,7 +738,7 @@ def _pipeline_training(run: Path, objects: str | None, force: bool, steps: list[
                 if not _state["quiet"]:
                     out.print(f"wrote {md}")
     if "check" in steps:
-        _run_and_report(run, ["check", "check-baseline"], objects, sel_cfg, force)
+        _run_and_report(run, CHECK_STAGES, objects, sel_cfg, force)
         from cograsp.labelers.check_stage import picks_report
 
         try:

@@ -145,6 +145,11 @@ class SelectConfig:
 @dataclass(frozen=True)
 class CheckConfig:
     trials: int = opt(10, "pick trials per grasp (object yaw and position, robot placement and hand vary)", low=1, high=1000)
+    execution_noise: tuple[float, ...] = opt(
+        (0.002, 0.03), "execution noise of every pick: metres, radians, uniform +- per axis on the grasp "
+        "pose; every (grasp, trial) is then its own simulation (0, 0: a grasp's trials share one)")
+    candidates: int = opt(8, "robot candidates per object checked for Table 2's random, candidates and oracle "
+                             "rows (a seeded random subset; all when fewer; at least select.top)", low=1, high=10_000)
 
 
 @dataclass(frozen=True)
@@ -189,7 +194,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "train": {"epochs": 1, "max_pairs": 64, "max_val_pairs": 64, "batch_size": 16,
                   "sa1_centres": 32, "sa2_centres": 8, "val_fraction": 0.34},
         "select": {"top": 3},
-        "check": {"trials": 2},
+        "check": {"trials": 2, "candidates": 4},
     },
     # the main job: under 10 minutes on 2 cores
     "default": {
@@ -248,6 +253,16 @@ def _coerce(section_cls: type, key: str, value: Any, where: str, problems: list[
             problems.append(f"{name}: expected a string, got {value!r}")
             return None
         return value
+    if hint == tuple[float, ...]:
+        if isinstance(value, str):
+            value = [v.strip() for v in value.strip("()[] ").split(",") if v.strip()]
+        try:
+            if isinstance(value, (str, bool)) or any(isinstance(v, bool) for v in value):
+                raise TypeError
+            return tuple(float(v) for v in value)
+        except (TypeError, ValueError):
+            problems.append(f"{name}: expected a list of numbers, got {value!r}")
+            return None
     if hint == tuple[str, ...]:
         if isinstance(value, str):
             value = [v.strip() for v in value.split(",") if v.strip()]
@@ -278,6 +293,12 @@ def _cross_checks(cfg: Config, problems: list[str]) -> None:
         problems.append(f"render.radius_min ({r.radius_min}) exceeds render.radius_max ({r.radius_max})")
     if r.elevation_min_deg > r.elevation_max_deg:
         problems.append("render.elevation_min_deg exceeds render.elevation_max_deg")
+    c = cfg.check
+    if len(c.execution_noise) != 2 or min(c.execution_noise, default=0.0) < 0:
+        problems.append(f"check.execution_noise: two values >= 0 (metres, radians), got {list(c.execution_noise)}")
+    if c.candidates < cfg.select.top:
+        problems.append(f"check.candidates ({c.candidates}) is below select.top ({cfg.select.top}): the "
+                        "random row of Table 2 draws as many candidates as the selection keeps")
 
 
 def merge(cfg: Config, overrides: dict[str, dict[str, Any]], source: str) -> Config:

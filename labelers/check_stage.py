@@ -1,22 +1,25 @@
 """Stage glue of the simulated pick checks (``cograsp check``) and the Table-2 report
 (``cograsp evaluate picks``). The simulation is :func:`cograsp.labelers.picks.check_picks`.
 
-Two stages write the same file layout: ``check`` for the pruning net's selection
-(``selection.h5``: CoGrasp's g_f) and ``check-baseline`` for the robot-centric baseline (the
-same number of candidates ranked by robot-only quality), so the two columns of Table 2 are
-checked under identical trials (the trial draws are seeded by the object, not the method).
+Three stages write the same file layout: ``check`` for the pruning net's selection
+(``selection.h5``: CoGrasp's g_f), ``check-baseline`` for the robot-centric baseline (the
+same number of candidates ranked by robot-only quality) and ``check-candidates`` for a seeded
+random subset of K robot candidates (the random, candidates and oracle rows of Table 2). All
+run under identical trials: the trial draws are seeded by the object, not the method.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from cograsp.errors import DataError
+from cograsp.errors import ConfigError, DataError
 from cograsp.records import ObjectRecord
 from cograsp.run import RunFolder
+from cograsp.schema import Dataset
 from cograsp.schema import register as register_kind
 from cograsp.seeds import rng_for
 from cograsp.stages import Product, Stage, UnitContext, register
@@ -31,7 +34,16 @@ def _picks_kind():
         doc="The same pick checks for the robot-centric baseline: the candidates of best "
             "robot-only quality, as many as the selection keeps.")
     register_kind(baseline)
-    return PICKS, baseline
+    candidates = dataclasses.replace(
+        PICKS, kind="picks_candidates", filename="picks_candidates.h5", stage="check-candidates",
+        doc="The same pick checks for K robot candidates drawn at random (seeded by the object; "
+            "all candidates when there are at most K): Table 2's random, candidates and oracle rows.",
+        datasets=(*PICKS.datasets,
+                  Dataset("candidate_indices", "i8", ("M",),
+                          "rows of robot.h5 checked, in the seeded random order (random row: the first P)")),
+        attrs={**PICKS.attrs, "n_candidates": "robot candidates of the object (m; K = min(m, check.candidates))"})
+    register_kind(candidates)
+    return PICKS, baseline, candidates
 
 
 def _pick_inputs(read, baseline: bool):
@@ -51,16 +63,22 @@ def _pick_inputs(read, baseline: bool):
     return rec, hand_mesh, poses, openings
 
 
-def _run_checks(ctx: UnitContext, baseline: bool) -> Product:
+def _checked(ctx: UnitContext, rec: ObjectRecord, hand_mesh, poses, openings) -> Product:
+    """Check these grasps under the object's trials: the generator is seeded by the object
+    (``check/trials``), never the method, so every method meets the same placements and hands."""
     from cograsp.labelers.picks import check_picks
 
-    rec, hand_mesh, poses, openings = _pick_inputs(ctx.read, baseline)
     results = check_picks(rec, poses, openings, hand_mesh,
                           rng_for(ctx.cfg.run.seed, ctx.unit, "check/trials"),
-                          trials=ctx.cfg.check.trials)
+                          trials=ctx.cfg.check.trials,
+                          execution_noise=tuple(ctx.cfg.check.execution_noise))
     attrs = results.to_attrs()
     attrs.pop("object_id", None)
     return Product(results.to_arrays(), attrs)
+
+
+def _run_checks(ctx: UnitContext, baseline: bool) -> Product:
+    return _checked(ctx, *_pick_inputs(ctx.read, baseline))
 
 
 def check_stage(ctx: UnitContext) -> Product:
@@ -75,6 +93,26 @@ def baseline_grasps(robot, k: int) -> tuple[np.ndarray, np.ndarray]:
 
 def check_baseline_stage(ctx: UnitContext) -> Product:
     return _run_checks(ctx, baseline=True)
+
+
+def candidate_subset(m: int, k: int, rng: np.random.Generator) -> np.ndarray:
+    """Rows of ``k`` of ``m`` robot candidates in a random order (all ``m`` when ``m <= k``,
+    still shuffled, so the first P rows are always a uniform random choice of P)."""
+    return rng.permutation(m)[:k].astype(np.int64)
+
+
+def check_candidates_stage(ctx: UnitContext) -> Product:
+    rec = ObjectRecord.from_arrays(*ctx.read("object"))
+    robot, _ = ctx.read("robot")
+    hands, _ = ctx.read("hands")
+    rec = dataclasses.replace(rec, world_from_object=robot["world_from_object"])
+    hand_mesh = (hands["vertices"], hands["faces"]) if len(hands["vertices"]) else None
+    m = len(robot["poses"])
+    rows = candidate_subset(m, ctx.cfg.check.candidates, ctx.rng("subset"))
+    product = _checked(ctx, rec, hand_mesh, robot["poses"][rows], robot["openings"][rows])
+    product.arrays["candidate_indices"] = rows
+    product.attrs["n_candidates"] = m
+    return product
 
 
 def watch_pick(run: RunFolder, object_id: str, cfg, *, grasp: int = 0, baseline: bool = False):
@@ -96,31 +134,64 @@ def watch_pick(run: RunFolder, object_id: str, cfg, *, grasp: int = 0, baseline:
     if not 0 <= grasp < len(poses):
         raise DataError(f"{object_id}: grasp {grasp} out of range (the selection keeps {len(poses)})")
     return check_picks(rec, poses[grasp:grasp + 1], openings[grasp:grasp + 1], hand_mesh,
-                       rng_for(cfg.run.seed, object_id, "check/trials"), trials=1, gui=True)
+                       rng_for(cfg.run.seed, object_id, "check/trials"), trials=1, gui=True,
+                       execution_noise=tuple(cfg.check.execution_noise))
 
 
-def picks_report(run: RunFolder, out_dir: Path | None = None) -> tuple[Path, Path, dict]:
-    """Table 2 in simulation: per object and category, 'leaves human grabbing portion' and
-    stability with 95% Wilson intervals, CoGrasp beside the robot-centric baseline."""
-    from cograsp.labelers.picks import PickResults, summarise_picks, write_table2
+METHOD_KINDS = (("cograsp", "picks"), ("robot-centric", "picks_baseline"))
 
-    summary, unchecked = {}, {}
-    for method, kind in (("cograsp", "picks"), ("robot-centric", "picks_baseline")):
-        results, categories = {}, {}
-        for oid in run.units(kind):
-            arrays, attrs = read_file(run.path(oid, kind), kind)
-            if arrays["reachable"].size == 0:  # no grasp to check
-                robot = run.path(oid, "robot")
-                why = read_file(robot, "robot")[1].get("outcome", "no grasp") if robot.is_file() else "no grasp"
-                unchecked[oid] = str(why).replace("_", " ")
-                continue
-            results[oid] = PickResults.from_arrays(arrays, {**attrs, "object_id": oid})
-            categories[oid] = read_file(run.path(oid, "object"), "object")[1]["category"]
-        if not results:
-            raise DataError(f"{run.root}: no {kind}.h5 with picks; run `cograsp check --run {run.root}` first")
-        summary[method] = summarise_picks(results, categories)
-    md, js = write_table2(summary, Path(out_dir) if out_dir else run.reports, unchecked=unchecked)
-    return md, js, summary
+
+def picks_report(run: RunFolder, out_dir: Path | None = None,
+                 objects: Sequence[str] | None = None) -> tuple[Path, Path, dict]:
+    """Table 2 in simulation (:func:`cograsp.labelers.picks.table2`) from a run's pick checks:
+    per object, category and overall, *leaves human grabbing portion*, *stable* and *both*
+    (the paper's success) with 95% Wilson intervals, for CoGrasp, the robot-centric baseline
+    and, where ``check-candidates`` ran for every object, a random selection of as many
+    candidates and the candidates / oracle bounds.
+
+    objects : the object ids to report (e.g. the run's test objects); None: every object with
+        CoGrasp pick checks. Each must have ``picks.h5`` and ``picks_baseline.h5``.
+    Writes ``table2.md`` and ``table2.json`` in ``out_dir`` (default ``<run>/reports``), both
+    naming the objects used. Returns (markdown path, json path, {method: summary}).
+    """
+    from cograsp.labelers.picks import PickResults, table2
+
+    have = {kind: set(run.units(kind)) for kind in ("picks", "picks_baseline", "picks_candidates")}
+    ids = sorted(have["picks"]) if objects is None else list(dict.fromkeys(objects))
+    if not ids:
+        raise DataError(f"{run.root}: no picks.h5 with picks; run `cograsp check --run {run.root}` first")
+    lacking = {kind: [o for o in ids if o not in have[kind]] for kind in ("picks", "picks_baseline")}
+    if any(lacking.values()):
+        parts = [f"no {kind}.h5 for {', '.join(miss)}" for kind, miss in lacking.items() if miss]
+        raise DataError(f"{run.root}: {'; '.join(parts)}; run `cograsp check --run {run.root} "
+                        f"--objects {','.join(sorted({o for miss in lacking.values() for o in miss}))}`")
+
+    def load(oid: str, kind: str) -> PickResults:
+        arrays, attrs = read_file(run.path(oid, kind), kind)
+        return PickResults.from_arrays(arrays, {**attrs, "object_id": oid})
+
+    results: dict[str, dict[str, PickResults]] = {m: {} for m, _ in METHOD_KINDS}
+    candidates, categories, unchecked = {}, {}, {}
+    for oid in ids:
+        loaded = {m: load(oid, kind) for m, kind in METHOD_KINDS}
+        if loaded["cograsp"].shape[0] == 0:  # no grasp to check
+            robot = run.path(oid, "robot")
+            why = read_file(robot, "robot")[1].get("outcome", "no grasp") if robot.is_file() else "no grasp"
+            unchecked[oid] = str(why).replace("_", " ")
+            continue
+        for m, r in loaded.items():
+            results[m][oid] = r
+        if oid in have["picks_candidates"]:
+            candidates[oid] = load(oid, "picks_candidates")
+        categories[oid] = read_file(run.path(oid, "object"), "object")[1]["category"]
+    if not categories:
+        raise DataError(f"{run.root}: none of {', '.join(ids)} has a grasp to check "
+                        f"({'; '.join(f'{o}: {w}' for o, w in unchecked.items())})")
+    try:
+        return table2(results, categories, Path(out_dir) if out_dir else run.reports,
+                      candidates=candidates, unchecked=unchecked, objects=ids)
+    except ConfigError as exc:  # e.g. checks of one object under different trials
+        raise DataError(f"{run.root}: {exc}; rerun `cograsp check --run {run.root} --force`") from None
 
 
 _picks_kind()
@@ -132,3 +203,7 @@ register(Stage(name="check-baseline", kind="picks_baseline", sections=("check",)
                reads=("object", "robot", "hands", "selection"),
                compute="cograsp.labelers.check_stage:check_baseline_stage",
                help="the same pick checks for the robot-centric baseline"))
+register(Stage(name="check-candidates", kind="picks_candidates", sections=("check",),
+               reads=("object", "robot", "hands"),
+               compute="cograsp.labelers.check_stage:check_candidates_stage",
+               help="the same pick checks for K random robot candidates (Table 2's random and bound rows)"))
