@@ -402,3 +402,34 @@ def test_ctrl_c_in_the_pipeline_says_what_was_kept_and_how_to_resume(tmp_path):
     assert "cograsp pipeline --preset tiny --out" in stderr
     res = invoke("inspect", str(run))
     assert res.exit_code == 0, res.output  # what was kept is valid
+
+
+def test_check_writes_candidates_and_table2_reports_the_named_objects(tiny_run, tmp_path):
+    """`cograsp check` (here through the pipeline) also checks K seeded random candidates
+    under the same trials, with execution noise; `evaluate picks --objects` reports just those
+    objects, names them, and refuses one without pick checks."""
+    folder = RunFolder(tiny_run)
+    assert folder.units("picks_candidates") == folder.units("picks")
+    for oid in folder.units("picks_candidates"):
+        arrays, attrs = read_file(folder.path(oid, "picks_candidates"), "picks_candidates")
+        robot, _ = read_file(folder.path(oid, "robot"), "robot")
+        rows = arrays["candidate_indices"]
+        assert len(rows) == min(len(robot["poses"]), 4) == len(set(rows.tolist()))  # tiny: K = 4
+        np.testing.assert_array_equal(arrays["poses"], robot["poses"][rows])
+        assert attrs["n_candidates"] == len(robot["poses"])
+        selected, _ = read_file(folder.path(oid, "picks"), "picks")
+        for name in ("object_yaw", "object_offset", "base_distance", "hand_index"):  # same trials
+            np.testing.assert_array_equal(arrays[name], selected[name])
+        assert json.loads(attrs["params"])["execution_noise"] == [0.002, 0.03]
+    data = json.loads((tiny_run / "reports" / "table2.json").read_text())
+    assert data["methods"] == ["cograsp", "robot-centric", "random", "candidates", "oracle"]
+    assert data["object_ids"] == folder.units("picks")
+    run = tmp_path / "copy"
+    shutil.copytree(tiny_run, run)
+    res = invoke("evaluate", "picks", "--run", str(run), "--objects", "builtin/mug-0,builtin/box-*")
+    assert res.exit_code == 0, res.output
+    text = (run / "reports" / "table2.md").read_text()
+    assert "Objects (2): builtin/mug-0, builtin/box-0" in text and "screwdriver" not in text
+    assert "| oracle (best P of K" in text and "both: stable and leaves it free" in text
+    res = invoke("evaluate", "picks", "--run", str(run), "--objects", "builtin/mug-0,builtin/hammer-0")
+    assert res.exit_code == 1 and "no picks.h5 for builtin/hammer-0" in res.output, res.output

@@ -170,3 +170,37 @@ def test_candidate_subset_is_seeded_and_takes_all_when_few():
     assert a.tolist() == b.tolist() and len(set(a.tolist())) == 4 and a.max() < 24
     few = candidate_subset(3, 8, np.random.default_rng(1))
     assert sorted(few.tolist()) == [0, 1, 2]
+
+
+def _perturbed(cases, noise, rng):
+    """The cases' grasps perturbed as check_picks perturbs a pick: a uniform shift per axis,
+    then a rotation vector uniform per component, applied about the gripper base."""
+    from scipy.spatial.transform import Rotation
+
+    out = []
+    for c in cases:
+        pose = c.object_from_gripper.copy()
+        shift = rng.uniform(-noise[0], noise[0], 3)
+        turn = rng.uniform(-noise[1], noise[1], 3)
+        pose[:3, :3] = Rotation.from_rotvec(turn).as_matrix() @ pose[:3, :3]
+        pose[:3, 3] += shift
+        out.append(dataclasses.replace(c, object_from_gripper=pose))
+    return out
+
+
+@pytest.mark.slow
+def test_good_grasps_hold_under_the_default_execution_noise():
+    """docs/picks.md, "Execution noise": the 120 good calibration grasps with and without the
+    default noise on top (measured 117/120 without, 113/120 with it, 105/120 at 5 mm / 0.05 rad)."""
+    from cograsp.datagen.gripper import load_gripper
+    from cograsp.labelers import calibration as cal
+
+    cases = cal.calibration_set(120, 0, np.random.default_rng(20261212), load_gripper("robotiq_2f85"))
+    held = {}
+    for noise in ((0.0, 0.0), picks.DEFAULT_EXECUTION_NOISE, (0.005, 0.05)):
+        res = cal.run_calibration(_perturbed(cases, noise, np.random.default_rng(7)))
+        held[noise] = int(res.stable.sum())
+        print(f"execution noise {noise}: good held {held[noise]}/{len(cases)}, by kind "
+              f"{ {k: int(res.stable[res.kinds == k].sum()) for k in sorted(set(res.kinds))} }")
+    assert held[picks.DEFAULT_EXECUTION_NOISE] >= 0.9 * len(cases)
+    assert held[(0.0, 0.0)] - held[picks.DEFAULT_EXECUTION_NOISE] <= 0.05 * len(cases)
