@@ -1423,6 +1423,8 @@ def table2(
     unchecked : object id -> why it has no picks; objects : every object asked for (listed)
     Returns (table2.md, table2.json, {method: :func:`summarise_picks` output}).
     """
+    if not results:
+        raise ConfigError("table2: no method's results")
     first = next(iter(results))
     problems = []
     for m, by_object in results.items():
