@@ -586,16 +586,70 @@ def evaluate(
 
 @evaluate_app.command("picks")
 @handle_errors
-def evaluate_picks(run: RunOpt) -> None:
-    """Table 2 in simulation: per object and category, success rates for 'leaves human
-    grabbing portion' and stability with 95% confidence intervals, CoGrasp beside the
-    robot-centric baseline; writes <run>/reports/table2.md and .json."""
+def evaluate_picks(
+    run: RunOpt,
+    objects: Annotated[str | None, typer.Option(
+        "--objects", help="comma-separated object ids or globs to report (default: the checked test objects of "
+                          "the run's training split or folds; every checked object when it has none)")] = None,
+) -> None:
+    """Table 2 in simulation: per object, category and overall, 'leaves human grabbing
+    portion', stability and both (the paper's success) with 95% Wilson intervals, for CoGrasp,
+    the robot-centric baseline, a random selection and the candidates / oracle bounds; writes
+    <run>/reports/table2.md and .json, which list the objects used."""
     from cograsp.labelers.check_stage import picks_report
 
-    md, _, _ = picks_report(RunFolder(run))
+    folder = RunFolder(run)
+    chosen = _report_objects(folder, objects)
+    if chosen is None:
+        chosen = _checked_test_objects(run, folder)
+    md, _, _ = picks_report(folder, objects=chosen)
     if not _state["quiet"]:
         out.print(md.read_text(), highlight=False)
         out.print(f"wrote {md}")
+
+
+def _checked_test_objects(run: Path, folder: RunFolder) -> list[str] | None:
+    """The test objects of the run's own training (split.json or folds.json) that have pick
+    checks; None (every checked object, with a warning) when the run has no split."""
+    from cograsp.training.stage import test_objects
+
+    ckpt = _default_checkpoint(run)
+    try:
+        tested = test_objects(ckpt)
+    except DataError as exc:
+        console.print(f"[yellow]warning:[/] {escape(str(exc))}; Table 2 covers every checked object, "
+                      "training objects included", highlight=False, soft_wrap=True)
+        return None
+    checked = set(folder.units("picks"))
+    chosen = [o for o in tested if o in checked]
+    if not chosen:
+        raise CograspError(f"{run}: none of the test objects of {ckpt} has pick checks; run "
+                           f"`cograsp check --run {run} --objects {','.join(tested)}`")
+    if not _state["quiet"]:
+        console.print(f"Table 2 on the {len(chosen)} checked test object(s) of {ckpt}", highlight=False)
+    return chosen
+
+
+def _report_objects(folder: RunFolder, objects: str | None) -> list[str] | None:
+    """``--objects`` of `evaluate picks`: ids as given (a missing one is an error in the report),
+    globs expanded over the run's checked objects."""
+    import fnmatch
+
+    if objects is None:
+        return None
+    ids: list[str] = []
+    for term in (t.strip() for t in objects.split(",") if t.strip()):
+        if any(ch in term for ch in "*?["):
+            matched = [u for u in folder.units("picks") if fnmatch.fnmatch(u, term)]
+            if not matched:
+                raise CograspError(f"{folder.root}: --objects {term!r} matches no checked object")
+            ids += matched
+        else:
+            ids.append(term)
+    return list(dict.fromkeys(ids))
+
+
+CHECK_STAGES = ["check", "check-baseline", "check-candidates"]
 
 
 @app.command()
@@ -605,6 +659,8 @@ def check(
     set_: SetOpt = None, force: ForceOpt = False, executor: ExecutorOpt = None,
     workers: WorkersOpt = None, fail_fast: FailFastOpt = False, seed: SeedOpt = None,
     trials: Annotated[int | None, typer.Option("--trials", help="trials per grasp (yaw, position, robot placement, hand)")] = None,
+    candidates: Annotated[int | None, typer.Option(
+        "--candidates", help="random robot candidates per object checked for Table 2's random and bound rows")] = None,
     catalog: CatalogOpt = None,
     gui: Annotated[bool, typer.Option("--gui", help="watch one pick in PyBullet's window (the first --objects object, "
                                                       "grasp --grasp); writes nothing")] = False,
@@ -613,14 +669,16 @@ def check(
 ) -> None:
     """Simulated UR5e pick checks (analytic IK, static collisions with table and hand, a
     free-floating 2F-85 lifting and shaking the object) of the selected grasps and of the
-    robot-centric baseline: objects/<id>/picks.h5 and picks_baseline.h5 (needs `cograsp select`;
-    default objects: those with a selection). Each pick also records the grasp as a UR5e tool0 pose (object_from_tool0, base_from_tool0)."""
+    robot-centric baseline, and of K random robot candidates per object (Table 2's random and
+    bound rows): objects/<id>/picks.h5, picks_baseline.h5 and picks_candidates.h5 (needs
+    `cograsp select`; default objects: those with a selection). Each pick also records the grasp
+    as a UR5e tool0 pose (object_from_tool0, base_from_tool0)."""
     _use_catalog(catalog)
     if gui:
         _watch_pick(run, objects, grasp, baseline)
         return
     objects = _objects_in_run(run, objects, "selection", "cograsp select")
-    explicit: dict[str, dict[str, Any]] = {"check": {"trials": trials}}
+    explicit: dict[str, dict[str, Any]] = {"check": {"trials": trials, "candidates": candidates}}
     saved = RunFolder(run).load_config()
     if saved is None or not saved.select.checkpoint:
         # objects named with --objects may still need a selection: the run's own net makes it
@@ -628,7 +686,7 @@ def check(
         default = _default_checkpoint(run)
         if default.is_file():
             explicit["select"] = {"checkpoint": str(default.resolve())}
-    _stage_command(["check", "check-baseline"], run, objects, preset, config, set_, force,
+    _stage_command(CHECK_STAGES, run, objects, preset, config, set_, force,
                    executor, workers, fail_fast, seed, explicit)
 
 
@@ -740,11 +798,20 @@ def _pipeline_training(run: Path, objects: str | None, force: bool, steps: list[
                 if not _state["quiet"]:
                     out.print(f"wrote {md}")
     if "check" in steps:
-        _run_and_report(run, ["check", "check-baseline"], objects, sel_cfg, force)
         from cograsp.labelers.check_stage import picks_report
+        from cograsp.training.stage import test_objects
 
+        try:  # Table 2 reports the test objects: only they are worth the simulation
+            tested = [o for o in test_objects(ckpt) if o in set(RunFolder(run).units("selection"))]
+        except DataError as exc:
+            console.print(f"[yellow]pick checks and table 2 skipped:[/] {escape(str(exc))}")
+            return
+        if not tested:
+            console.print("[yellow]pick checks and table 2 skipped:[/] no test object has a selection")
+            return
+        _run_and_report(run, CHECK_STAGES, ",".join(tested), sel_cfg, force)
         try:
-            md, _, _ = picks_report(RunFolder(run))  # a fresh view of the manifest the checks updated
+            md, _, _ = picks_report(RunFolder(run), objects=tested)  # a fresh view of the manifest
         except DataError as exc:  # e.g. no object has a grasp to check
             console.print(f"[yellow]table 2 skipped:[/] {escape(str(exc))}")
             return
