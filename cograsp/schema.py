@@ -235,7 +235,8 @@ SELECTION = FileKind(
                     "the oracle-region bound) or run (no annotated region)"},
 )
 
-KINDS: dict[str, FileKind] = {k.kind: k for k in (OBJECT, VIEWS, SCENE, COMPLETION, ROBOT, HANDS, LABELS, SELECTION)}
+CORE_KINDS = (OBJECT, VIEWS, SCENE, COMPLETION, ROBOT, HANDS, LABELS, SELECTION)
+KINDS: dict[str, FileKind] = {k.kind: k for k in CORE_KINDS}
 
 
 def register(kind: FileKind) -> None:
@@ -265,8 +266,12 @@ def file_kind(name: str) -> FileKind:
 
 
 def markdown(kinds: dict[str, FileKind] | None = None) -> str:
-    """``docs/schema.md``, generated from the declarations above (or the given ``kinds``)."""
+    """``docs/schema.md``, generated from the declarations above (or the given ``kinds``): the
+    core kinds in pipeline order, then the registered ones by name, so the page does not
+    depend on which module happened to be imported first."""
     kinds = KINDS if kinds is None else kinds
+    core = [k.kind for k in CORE_KINDS if k.kind in kinds]
+    kinds = {name: kinds[name] for name in [*core, *sorted(set(kinds) - set(core))]}
     out = [
         "# cograsp file schema",
         "",
