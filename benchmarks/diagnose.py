@@ -1,0 +1,122 @@
+"""Where CoGrasp's Table 2 loses, stage by stage, on a checked run's test objects.
+
+    python benchmarks/diagnose.py --run RUN [--objects a,b] [--json FILE]
+
+Reads what `cograsp check` wrote for the K random candidates of each object
+(``picks_candidates.h5``) beside the labels, the hands and the selection, and prints, per test
+object and pooled (test objects of the run's split or folds by default):
+
+1. **candidates**: shares of the checked candidates that are stable, leave the human grabbing
+   portion free, and both (is there anything good to find?);
+2. **hands**: of the run's hand vertices within 5 mm of the surface, the share within 5 mm
+   of the annotated region (exact distances; do the hands the labels are made with sit where
+   people hold?), NaN for an object without a region;
+3. **labels**: AUROC of a candidate's share of positive pairs (labels.h5) for "leaves the
+   portion free" (the rate over its trials >= 0.5) and for "both" (does label c agree with
+   what Table 2 counts?);
+4. **net**: AUROC of the net's aggregated score (selection.h5 ``scores``) for the same two
+   outcomes, and of robot-only quality for "stable";
+5. **selection**: the both-rates of the CoGrasp, robot-centric, random and oracle rows
+   (Table 2's numbers), so each stage's loss shows beside the end result.
+
+AUROC is computed within each object (candidates of different objects are not ranked against
+each other) and averaged over the objects where both classes occur; "n/a" where none does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def _within(scores: list[np.ndarray], labels: list[np.ndarray]) -> tuple[float, int]:
+    from cograsp.training.train import auroc
+
+    vals = [auroc(s, y) for s, y in zip(scores, labels, strict=True) if 0 < y.sum() < len(y)]
+    return (float(np.mean(vals)) if vals else float("nan")), len(vals)
+
+
+def diagnose(run: Path, objects: list[str] | None = None) -> dict:
+    from cograsp.datagen.hand_grasps import region_contact_share
+    from cograsp.labelers.picks import PickResults
+    from cograsp.records import ObjectRecord
+    from cograsp.run import RunFolder
+    from cograsp.store import read_file
+    from cograsp.training.stage import test_objects
+
+    folder = RunFolder(run)
+    if objects is None:
+        folds = run / "training" / "folds" / "folds.json"
+        objects = test_objects(folds if folds.is_file() else run / "training" / "checkpoints" / "best.pt")
+    rows, acc = [], {k: [] for k in ("label_free", "label_both", "net_free", "net_both", "quality_stable", "free", "both")}
+    for oid in objects:
+        if not folder.path(oid, "picks_candidates").is_file():
+            continue
+        arrays, attrs = read_file(folder.path(oid, "picks_candidates"), "picks_candidates")
+        res = PickResults.from_arrays(arrays, {**attrs, "object_id": oid})
+        if res.shape[0] == 0:
+            continue
+        idx = np.asarray(arrays["candidate_indices"], np.int64)
+        stable = (res.stable & (res.failure == 0)).mean(1)
+        free, both = res.region_free.mean(1), res.both.mean(1)
+        labels, _ = read_file(folder.path(oid, "labels"), "labels")
+        pos = np.zeros(idx.max() + 1)
+        for j in range(len(pos)):
+            sel = labels["robot_index"] == j
+            pos[j] = labels["label"][sel].mean() if sel.any() else 0.0
+        sel_arrays, sel_attrs = read_file(folder.path(oid, "selection"), "selection")
+        robot, _ = read_file(folder.path(oid, "robot"), "robot")
+        hands, _ = read_file(folder.path(oid, "hands"), "hands")
+        rec = ObjectRecord.load(folder.path(oid, "object"))
+        share = region_contact_share(rec.vertices, rec.faces, rec.region_mask, hands["vertices"])
+        y_free, y_both, y_stable = free >= 0.5, both >= 0.5, stable >= 0.5
+        for key, s, y in (("label_free", pos[idx], y_free), ("label_both", pos[idx], y_both),
+                          ("net_free", sel_arrays["scores"][idx], y_free),
+                          ("net_both", sel_arrays["scores"][idx], y_both),
+                          ("quality_stable", robot["quality"][idx], y_stable)):
+            acc[key].append((np.asarray(s, np.float64), y))
+        acc["free"].append(free)
+        acc["both"].append(both)
+        rows.append({"object_id": oid, "candidates": int(len(idx)), "stable": float(stable.mean()),
+                     "free": float(free.mean()), "both": float(both.mean()),
+                     "hands_on_region": share, "selection_hands": str(sel_attrs.get("hands", "?"))})
+    pooled = {key: _within([s for s, _ in v], [y for _, y in v]) for key, v in acc.items()
+              if key not in ("free", "both")}
+    table2 = json.loads((run / "reports" / "table2.json").read_text()) if (run / "reports" / "table2.json").is_file() else None
+    return {"objects": rows, "auroc": pooled, "table2": table2}
+
+
+def _fmt(x: float) -> str:
+    return "n/a" if x != x else f"{x:.3f}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--run", type=Path, required=True)
+    ap.add_argument("--objects", default=None, help="comma-separated ids (default: the test objects)")
+    ap.add_argument("--json", type=Path, default=None)
+    a = ap.parse_args(argv)
+    d = diagnose(a.run, a.objects.split(",") if a.objects else None)
+    print("| object | checked candidates | stable | leaves free | both | hand contacts on region | selection hands |")
+    print("|---|---|---|---|---|---|---|")
+    for r in d["objects"]:
+        print(f"| {r['object_id']} | {r['candidates']} | {_fmt(r['stable'])} | {_fmt(r['free'])} | "
+              f"{_fmt(r['both'])} | {_fmt(r['hands_on_region'])} | {r['selection_hands']} |")
+    print()
+    print("| ranking (within object, mean over objects with both classes) | AUROC | objects |")
+    print("|---|---|---|")
+    names = {"label_free": "label c (share of positive pairs) -> leaves free",
+             "label_both": "label c -> both", "net_free": "net score -> leaves free",
+             "net_both": "net score -> both", "quality_stable": "robot quality -> stable"}
+    for key, (v, n) in d["auroc"].items():
+        print(f"| {names[key]} | {_fmt(v)} | {n} |")
+    if a.json:
+        a.json.write_text(json.dumps(d, indent=2, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
