@@ -37,7 +37,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from cograsp.datagen import hand_asset as asset
-from cograsp.errors import ConfigError, DataError
+from cograsp.errors import ConfigError, DataError, MeshError
 from cograsp.extras import require
 
 torch = require("torch", extra="train")
@@ -227,6 +227,89 @@ def _check_shapes(data: dict[str, Any], path: Path) -> None:
         raise DataError(f"{path}: " + "; ".join(problems))
 
 
+# --- Closing the surface at the wrist ---------------------------------------------------------
+
+WRIST_LOOP_WEIGHT = 0.5  # a boundary loop is the wrist opening when its vertices' mean wrist
+# skinning weight is at least this (MANO's wrist ring is skinned to the wrist joint)
+
+
+def wrist_cap(faces: np.ndarray, weights: np.ndarray, source: Path | str) -> tuple[np.ndarray, np.ndarray]:
+    """The wrist opening of a hand surface and the faces that close it.
+
+    faces : (F, 3) int64 triangles; weights : (V, 16) skinning weights; source : the model
+    file (named in errors). MANO's surface is open at the wrist (one boundary loop); the
+    open asset is closed. Returns ``loop`` (k,) int64, the boundary vertices in order (empty
+    when the surface is closed), and ``cap`` (k, 3) int64, a fan of faces from the loop's
+    centroid, which is the extra vertex with index V (:meth:`HandModel.closed_vertices`
+    appends it), wound like the faces around it so the closed surface is consistently
+    oriented.
+
+    Raises MeshError naming the file and the open edges when the surface cannot be closed
+    this way: edges shared by more than two faces, a boundary vertex on two loops, or
+    boundary loops other than the wrist.
+    """
+    faces = np.asarray(faces, np.int64)
+    n_vertices = len(weights)
+    directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    key = np.sort(directed, axis=1)
+    uniq, inverse, count = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    if (count > 2).any():
+        bad = uniq[count > 2]
+        raise MeshError(
+            f"{source}: the hand surface cannot be closed: {len(bad)} edge(s) shared by more "
+            f"than two faces, e.g. {bad[:8].tolist()}"
+        )
+    open_edges = directed[count[inverse.reshape(-1)] == 1]  # (k, 2) a -> b as wound
+    if len(open_edges) == 0:
+        return np.zeros(0, np.int64), np.zeros((0, 3), np.int64)
+    following: dict[int, int] = {}
+    for a, b in open_edges.tolist():
+        if a in following:
+            raise MeshError(
+                f"{source}: the hand surface cannot be closed: vertex {a} lies on two "
+                f"boundary loops; open edges {_edges_text(open_edges)}"
+            )
+        following[a] = b
+    loops = []
+    unseen = set(following)
+    while unseen:
+        start = min(unseen)
+        loop = [start]
+        unseen.discard(start)
+        nxt = following[start]
+        while nxt != start:
+            if nxt not in unseen:  # a path that does not come back: not a loop
+                raise MeshError(
+                    f"{source}: the hand surface cannot be closed: its boundary does not "
+                    f"form loops; open edges {_edges_text(open_edges)}"
+                )
+            loop.append(nxt)
+            unseen.discard(nxt)
+            nxt = following[nxt]
+        loops.append(np.array(loop, np.int64))
+    wrist_weight = [float(np.asarray(weights)[lp, 0].mean()) for lp in loops]
+    best = int(np.argmax(wrist_weight))
+    others = [lp for k, lp in enumerate(loops) if k != best]
+    if wrist_weight[best] < WRIST_LOOP_WEIGHT:
+        others = loops
+    if others:
+        edges = np.concatenate([np.stack([lp, np.roll(lp, -1)], axis=1) for lp in others])
+        raise MeshError(
+            f"{source}: the hand surface cannot be closed: {len(others)} hole(s) other than "
+            f"the wrist ({len(edges)} open edges: {_edges_text(edges)}); only the wrist "
+            "opening is capped"
+        )
+    loop = loops[best]
+    # boundary edge a -> b belongs to a face wound a -> b; the cap face runs b -> a -> centre
+    cap = np.stack([np.roll(loop, -1), loop, np.full(len(loop), n_vertices)], axis=1)
+    return loop, cap
+
+
+def _edges_text(edges: np.ndarray, limit: int = 12) -> str:
+    shown = ", ".join(f"{a}-{b}" for a, b in np.asarray(edges)[:limit].tolist())
+    return shown + (f", ... ({len(edges)} in all)" if len(edges) > limit else "")
+
+
 # --- Joint limits -----------------------------------------------------------------------------
 
 
@@ -326,7 +409,10 @@ class HandModel:
     weights (V, 16), parents (16,) int64 (root -1), faces (F, 3) int64, palm_faces (P,)
     int64 face indices, fingertip_ids (5,) int64 (thumb, index, middle, ring, pinky),
     hands_components (45, 45) rows = PCA directions, hands_mean (45,); ``joint_limits``
-    (:class:`JointLimits`, numpy); ``source`` (the file); ``is_official`` (bool).
+    (:class:`JointLimits`, numpy); ``source`` (the file); ``is_official`` (bool);
+    ``wrist_loop`` (k,) int64 boundary vertices of the wrist opening (empty for a closed
+    surface) and ``closed_faces`` (F + k, 3) int64, the faces plus the wrist cap, indexing
+    :meth:`closed_vertices` (a watertight surface for containment tests).
     """
 
     def __init__(
@@ -365,6 +451,7 @@ class HandModel:
             tips = np.array(asset.MANO_FINGERTIP_IDS, dtype=np.int64)
         else:
             tips = asset.fingertips_from_template(v_template, weights, rest_joints)
+        loop, cap = wrist_cap(faces, weights, source)
         frames = asset.anatomical_frames(rest_joints)
         self.joint_limits = JointLimits(
             frames, asset.LIMITS_LOWER.copy(), asset.LIMITS_UPPER.copy()
@@ -382,6 +469,8 @@ class HandModel:
         self.parents = torch.as_tensor(parents, dtype=torch.int64)
         self._parent_list = [int(x) for x in parents]
         self.faces = torch.as_tensor(faces, dtype=torch.int64)
+        self.wrist_loop = torch.as_tensor(loop, dtype=torch.int64)
+        self.closed_faces = torch.as_tensor(np.concatenate([faces, cap]), dtype=torch.int64)
         self.palm_faces = torch.as_tensor(palm, dtype=torch.int64)
         self.fingertip_ids = torch.as_tensor(tips, dtype=torch.int64)
         self.hands_components = t(np.asarray(data["hands_components"], dtype=np.float64))
@@ -556,6 +645,19 @@ class HandModel:
         return HandOutput(verts, joints, keypoints, out_tf)
 
     __call__ = forward
+
+    def closed_vertices(self, vertices):
+        """Vertices (..., V, 3) (torch or numpy) with the wrist cap's centre (the mean of the
+        wrist loop) appended, (..., V + 1, 3), for :attr:`closed_faces`; unchanged when the
+        surface is closed."""
+        if len(self.wrist_loop) == 0:
+            return vertices
+        loop = self.wrist_loop.cpu().numpy() if isinstance(vertices, np.ndarray) else self.wrist_loop
+        if isinstance(vertices, np.ndarray):
+            centre = vertices[..., loop, :].mean(axis=-2, keepdims=True)
+            return np.concatenate([vertices, centre], axis=-2)
+        centre = vertices[..., loop.to(vertices.device), :].mean(dim=-2, keepdim=True)
+        return torch.cat([vertices, centre], dim=-2)
 
     def approach(self, vertices: torch.Tensor) -> torch.Tensor:
         """(B, 3) hand approach a_h: the normalised mean of the unit normals of the palm faces

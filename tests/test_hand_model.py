@@ -301,3 +301,63 @@ def test_default_uses_the_env_file_when_set(asset_path, tmp_path, monkeypatch):
     model = HandModel.default(cache_dir=tmp_path / "unused")
     assert model.source == path and model.is_official
     assert not (tmp_path / "unused").exists()
+
+
+def _open_at_wrist(data: dict, extra_hole: bool = False) -> dict:
+    """The asset's arrays with the faces of its proximal end (all vertices within 6 mm of the
+    most proximal one along +x) removed, as MANO's surface is open at the wrist; with
+    ``extra_hole`` one face at the index fingertip removed too."""
+    v = np.asarray(data["v_template"])
+    f = np.asarray(data["f"])
+    drop = (v[f][:, :, 0] < v[:, 0].min() + 0.006).all(axis=1)
+    if extra_hole:
+        tip = int(np.asarray(data["fingertip_ids"])[1])
+        drop |= np.arange(len(f)) == int(np.flatnonzero((f == tip).any(axis=1))[0])
+    return {**data, "f": f[~drop]}
+
+
+def test_wrist_opening_is_capped_to_a_watertight_surface(asset_path, model64, tmp_path):
+    import trimesh
+
+    # the asset is closed: no cap
+    assert len(model64.wrist_loop) == 0 and torch.equal(model64.closed_faces, model64.faces)
+    data = load_mano_pickle(asset_path)
+    path = tmp_path / "MANO_RIGHT.pkl"
+    _official_structure_pickle(_open_at_wrist(data), path)
+    model = HandModel.from_file(path, dtype=torch.float64)
+    open_mesh = trimesh.Trimesh(model.v_template.numpy(), model.faces.numpy(), process=False)
+    assert not open_mesh.is_watertight
+    loop = model.wrist_loop.numpy()
+    assert len(loop) >= 6 and float(model.weights[loop, 0].mean()) > 0.5
+    assert len(model.closed_faces) == len(model.faces) + len(loop)
+    pose = torch.as_tensor(model.joint_limits.sample(np.random.default_rng(4), 2))
+    v = model.closed_vertices(model.forward(pose=pose).vertices)
+    assert v.shape == (2, model.n_vertices + 1, 3)
+    np.testing.assert_allclose(v[:, -1].numpy(), v[:, loop].mean(dim=1).numpy())
+    np.testing.assert_allclose(model.closed_vertices(v[:, :-1].numpy()), v.numpy())
+    for b in range(2):
+        mesh = trimesh.Trimesh(v[b].numpy(), model.closed_faces.numpy(), process=False)
+        mesh.remove_unreferenced_vertices()
+        assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
+
+
+def test_a_hand_with_a_hole_besides_the_wrist_is_refused(asset_path, tmp_path):
+    from cograsp.errors import MeshError
+
+    data = load_mano_pickle(asset_path)
+    path = tmp_path / "holed.pkl"
+    _official_structure_pickle(_open_at_wrist(data, extra_hole=True), path)
+    with pytest.raises(MeshError, match=r"holed\.pkl: the hand surface cannot be closed: 1 "
+                       r"hole\(s\) other than the wrist \(3 open edges: \d+-\d+, \d+-\d+, \d+-\d+\)"):
+        HandModel.from_file(path)
+    # a fingertip hole and a closed wrist: the one hole is not the wrist opening
+    holed = _open_at_wrist(data, extra_hole=True)["f"]
+    wrist = _open_at_wrist(data)["f"]
+    keep = {tuple(t) for t in holed.tolist()}
+    data["f"] = np.concatenate(
+        [holed, [t for t in np.asarray(data["f"]).tolist() if tuple(t) not in keep
+                 and tuple(t) not in {tuple(w) for w in wrist.tolist()}]]
+    )
+    _official_structure_pickle(data, path)
+    with pytest.raises(MeshError, match=r"1 hole\(s\) other than the wrist \(3 open edges"):
+        HandModel.from_file(path)
