@@ -100,6 +100,10 @@ class HandsConfig:
     num: int = opt(20, "hand grasps delivered per object (n)", low=1, high=10_000)
     prior: bool = opt(True, "human-preference prior: hands grasp the object's human grasp region when it has one")
     max_penetration_mm: float = opt(5.0, "acceptance: deepest hand vertex inside the object (mm)", low=0.0)
+    max_object_in_hand_mm: float = opt(5.0, "acceptance: deepest object surface point inside the hand (mm); "
+                                       "catches thin parts passing between hand vertices", low=0.0)
+    betas_scale: float = opt(1.0, "hand shape variety: betas = scale x N(0, I) clipped to +-2 per hand "
+                             "(0: every hand the model's mean shape)", low=0.0, high=10.0)
     min_contacts: int = opt(3, "acceptance: hand vertices within the contact distance of the surface", low=0)
     steps: int = opt(150, "optimisation steps per batch of hands", low=1, high=100_000)
     batch: int = opt(64, "hands optimised together (several rounds until n are accepted)", low=1, high=4096)

@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 SCHEMA_MAJOR = 1
-SCHEMA_MINOR = 0
+SCHEMA_MINOR = 1  # 1.1: hands.h5 object_in_hand_mm (two-way penetration)
 SCHEMA = f"cograsp/{SCHEMA_MAJOR}.{SCHEMA_MINOR}"
 
 # Root attributes every file carries (DESIGN.md "Data").
@@ -176,7 +176,8 @@ HANDS = FileKind(
         "vertices so reading never needs a MANO file.",
     datasets=(
         Dataset("pose", "f4", ("N", 45), "MANO finger pose, axis-angle per joint (15 x 3), radians"),
-        Dataset("betas", "f4", ("N", 10), "MANO shape parameters"),
+        Dataset("betas", "f4", ("N", 10), "MANO shape parameters, drawn per hand: "
+                "betas_scale x N(0, I) clipped to +-2 (params)"),
         Dataset("global_orient", "f4", ("N", 3), "root rotation, axis-angle", "object<-hand"),
         Dataset("transl", "f4", ("N", 3), "root translation, metres", "object"),
         Dataset("vertices", "f4", ("N", "V", 3), "posed hand surface", "object"),
@@ -185,6 +186,8 @@ HANDS = FileKind(
         Dataset("faces", "i8", ("F", 3), "hand triangles (same for every grasp)"),
         Dataset("point_ids", "i8", ("Ph",), "vertex ids forming PC^h (a fixed subset)"),
         Dataset("penetration_mm", "f4", ("N",), "deepest hand vertex inside the object, mm"),
+        Dataset("object_in_hand_mm", "f4", ("N",), "deepest object surface sample inside the closed "
+                "hand surface (wrist capped), mm; written since cograsp/1.1", optional=True),
         Dataset("contact_vertices", "i8", ("N",), "hand vertices within the contact distance of the surface"),
         Dataset("region_vertices", "i8", ("N",), "hand vertices within 5 mm of the human grasp region"),
         Dataset("energy", "f4", ("N",), "final optimisation energy"),

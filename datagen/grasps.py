@@ -92,15 +92,17 @@ def hands_stage(ctx: UnitContext) -> Product:
     hands = synthesize_hand_grasps(
         model, rec.volume_vertices, rec.volume_faces, cfg.num, ctx.rng(),
         render_vertices=rec.vertices, render_faces=rec.faces, region_mask=region, prior=cfg.prior,
-        max_penetration_mm=cfg.max_penetration_mm, min_contacts=cfg.min_contacts,
-        steps=cfg.steps, batch=cfg.batch, rounds=cfg.rounds)
+        max_penetration_mm=cfg.max_penetration_mm,
+        max_object_in_hand_mm=cfg.max_object_in_hand_mm, min_contacts=cfg.min_contacts,
+        betas_scale=cfg.betas_scale, steps=cfg.steps, batch=cfg.batch, rounds=cfg.rounds)
     arrays = {
         "pose": hands.pose, "betas": hands.betas, "global_orient": hands.global_orient,
         "transl": hands.transl, "vertices": hands.vertices, "keypoints": hands.keypoints,
         "approach": hands.approach,
         "faces": np.asarray(model.faces.cpu().numpy(), np.int64),
         "point_ids": np.asarray(hand_point_ids(model, cfg.n_points), np.int64),
-        "penetration_mm": hands.penetration_mm, "contact_vertices": hands.contact_vertices,
+        "penetration_mm": hands.penetration_mm, "object_in_hand_mm": hands.object_in_hand_mm,
+        "contact_vertices": hands.contact_vertices,
         "region_vertices": hands.region_vertices, "energy": hands.energy,
     }
     arrays = {k: (v.astype(np.float32) if v.dtype.kind == "f" else v) for k, v in arrays.items()}

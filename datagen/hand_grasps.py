@@ -41,12 +41,15 @@ deterministic for a given generator state and torch thread count.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import time
+import weakref
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import trimesh
 from scipy.spatial import cKDTree
 
 from cograsp.datagen import hand_asset as asset
@@ -63,6 +66,17 @@ CONTACT_DISTANCE_M = 0.005  # a hand vertex within this of the surface is "in co
 REGION_DISTANCE_M = 0.005  # a hand vertex within this of a region face "touches the region"
 MAX_INSIDE_FRACTION = 0.05  # acceptance: at most this fraction of hand vertices inside
 MIN_FACING = 0.0  # acceptance: a_h . unit(nearest surface point - palm centre) at least this
+CAPSULE_SHRINK = 0.85  # hand_capsules: radius = this x the nearest skinned vertex (betas)
+CAPSULE_SAMPLES = 48  # object samples per hand in the object-in-hand term (deepest first)
+CAPSULE_REFRESH = 10  # ... chosen again every this many steps
+CAPSULE_POOL = 1024  # ... out of this many nearest to the hand at the batch's start
+CAPSULE_STRIDE = 3  # ... taken from every this-th object sample
+BETA_CLIP = 2.0  # sampled betas: N(0, I) clipped to +-this (sample_betas)
+PARITY_CELL_FRACTION = 0.5  # object_in_hand's ray buckets: this fraction of a hand triangle
+SAMPLE_SPACING_M = 0.002  # object-in-hand test: one object surface sample per this squared
+MAX_OBJECT_SAMPLES = 40_000  # ... and at most this many per object
+INTERIOR_MARGIN = 1.5  # hand_interior_radii: the flat mean hand's bounds times this (betas,
+# pose); an object sample farther than that from its nearest hand vertex is outside the hand
 PREFILTER_PITCHES = 1.5  # exact tests only where the voxel SDF is below this many pitches
 # (+ the contact distance): the field is within about a pitch of the truth near the surface
 
@@ -71,6 +85,7 @@ WEIGHTS = {
     "penetration": 0.5,  # per (mm + mm^2) of depth, summed over the optimised vertices
     "pose": 10.0,  # per rad^2 of soft-min squared distance to the grasp-type prototypes
     "outside": 0.02,  # per palmar vertex touching the object outside the region (prior on)
+    "object_in_hand": 1.0,  # per (mm + mm^2) of object-sample depth inside the hand capsules
 }
 GROUP_NAMES = ("thumb", "index", "middle", "ring", "pinky", "palm")
 GROUP_WEIGHTS = (1.0, 1.0, 0.6, 0.3, 0.2, 0.3)
@@ -102,13 +117,15 @@ class HandGrasps:
     """Hand grasps of one object; every array in the object frame, metres / radians.
 
     pose : (n, 45) float32             MANO finger pose, axis-angle per joint (15 x 3)
-    betas : (n, 10) float32            MANO shape (zeros: the model's mean hand)
+    betas : (n, 10) float32            MANO shape, drawn per hand (:func:`sample_betas`)
     global_orient : (n, 3) float32     root rotation, axis-angle, object_from_hand
     transl : (n, 3) float32            root translation (MANO's ``transl``), metres
     vertices : (n, V, 3) float32       posed hand surface, object frame
     keypoints : (n, 21, 3) float32     16 joints + 5 fingertips, object frame
     approach : (n, 3) float32          a_h (``HandModel.approach``), out of the palm
     penetration_mm : (n,) float32      deepest hand vertex inside the object (exact), mm
+    object_in_hand_mm : (n,) float32   deepest object surface sample inside the closed hand
+                                       (exact per sample, :func:`object_in_hand`), mm
     contact_vertices : (n,) int64      hand vertices within CONTACT_DISTANCE_M (5 mm) of the
                                        surface (inside vertices count)
     region_vertices : (n,) int64       hand vertices within REGION_DISTANCE_M (5 mm) of the
@@ -131,6 +148,7 @@ class HandGrasps:
     keypoints: np.ndarray
     approach: np.ndarray
     penetration_mm: np.ndarray
+    object_in_hand_mm: np.ndarray
     contact_vertices: np.ndarray
     region_vertices: np.ndarray
     energy: np.ndarray
@@ -334,7 +352,7 @@ def trilinear_torch_ref(
 class FastHand:
     """Linear blend skinning of a fixed vertex subset, for the optimisation loop.
 
-    Equal to ``model.forward(pose=pose).vertices[:, ids]`` (zero betas, zero global
+    Equal to ``model.forward(pose=pose, betas=betas).vertices[:, ids]`` (zero global
     orientation and translation) — its slow reference, tested equal — but it skins only
     ``ids`` and walks the kinematic tree level by level (MANO's tree is wrist + five chains
     of three), so a step costs a few batched matmuls instead of a full forward pass.
@@ -347,6 +365,9 @@ class FastHand:
         v = model.v_template[self.ids]  # (S, 3), zero betas
         self.v = v
         self.joints = model.rest_joints()[0]  # (16, 3)
+        self.shapedirs = model.shapedirs[self.ids]  # (S, 3, K)
+        # rest joints are linear in betas: J(b) = J(0) + (J_regressor @ shapedirs) . b
+        self.joint_shapedirs = torch.einsum("jv,vck->jck", model.J_regressor, model.shapedirs)
         self.weights = model.weights[self.ids]  # (S, 16)
         pd = model.posedirs.reshape(135, -1, 3)[:, self.ids].reshape(135, -1)
         self.posedirs = pd if bool(pd.abs().max() > 0) else None
@@ -358,35 +379,106 @@ class FastHand:
         self.flat_hand_mean = model.flat_hand_mean
         self.hands_mean = model.hands_mean
 
-    def vertices(self, pose: torch.Tensor) -> torch.Tensor:
-        """(B, S, 3) hand-frame vertices for MANO axis-angle ``pose`` (B, 45), metres."""
+    def shaped(self, betas: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rest subset vertices (B, S, 3) and rest joints (B, 16, 3) for betas (B, k)."""
+        k = betas.shape[1]
+        v = self.v + torch.einsum("sck,bk->bsc", self.shapedirs[..., :k], betas)
+        j = self.joints + torch.einsum("jck,bk->bjc", self.joint_shapedirs[..., :k], betas)
+        return v, j
+
+    def vertices(self, pose: torch.Tensor, betas: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, S, 3) hand-frame vertices for MANO axis-angle ``pose`` (B, 45) and ``betas``
+        (B, k) (zeros when None), metres."""
+        b = pose.shape[0]
+        if betas is None:
+            shaped = (self.v.expand(b, -1, -1), self.joints.expand(b, -1, -1))
+        else:
+            shaped = self.shaped(betas)
+        return self.pose(pose, shaped)[0]
+
+    def pose(self, pose: torch.Tensor, shaped: tuple[torch.Tensor, torch.Tensor]):
+        """Posed subset vertices (B, S, 3), accumulated joint rotations (B, 16, 3, 3) and
+        posed joints (B, 16, 3), hand frame, for ``pose`` (B, 45) and ``shaped`` =
+        :meth:`shaped` (computed once per batch: betas are fixed while optimising)."""
         from cograsp.datagen.hand_model import axis_angle_to_matrix
 
         b = pose.shape[0]
         full = pose if self.flat_hand_mean else pose + self.hands_mean
         rot = axis_angle_to_matrix(full.reshape(b, 15, 3))  # (B, 15, 3, 3) joints 1..15
-        v = self.v.expand(b, -1, -1)
+        v, j = shaped
         if self.posedirs is not None:
             eye = torch.eye(3, dtype=rot.dtype, device=rot.device)
             v = v + ((rot - eye).reshape(b, 135) @ self.posedirs).reshape(b, -1, 3)
-        j = self.joints
         # accumulated joint rotations and posed joint positions, root = [I | J_0]
         rots = torch.empty(b, 16, 3, 3, dtype=rot.dtype, device=rot.device)
         trans = torch.empty(b, 16, 3, dtype=rot.dtype, device=rot.device)
         rots[:, 0] = torch.eye(3, dtype=rot.dtype, device=rot.device)
-        trans[:, 0] = j[0]
+        trans[:, 0] = j[:, 0]
         for level in self.levels:
             par = self.parents[level]
             pr, pt = rots[:, par], trans[:, par]  # (B, 5, 3, 3), (B, 5, 3)
-            rel = j[level] - j[par]  # (5, 3)
+            rel = j[:, level] - j[:, par]  # (B, 5, 3)
             rots[:, level] = pr @ rot[:, level - 1]
-            trans[:, level] = torch.einsum("nkij,kj->nki", pr, rel) + pt
+            trans[:, level] = torch.einsum("nkij,nkj->nki", pr, rel) + pt
         # skinning transforms [R | t - R J_rest], blended by the weights
-        skin_t = trans - torch.einsum("nkij,kj->nki", rots, j)
+        skin_t = trans - torch.einsum("nkij,nkj->nki", rots, j)
         a = torch.cat([rots.reshape(b, 16, 9), skin_t], dim=2)  # (B, 16, 12)
         blend = torch.matmul(self.weights, a)  # (B, S, 12)
         r = blend[..., :9].reshape(b, -1, 3, 3)
-        return (r @ v[..., None])[..., 0] + blend[..., 9:]
+        return (r @ v[..., None])[..., 0] + blend[..., 9:], rots, trans
+
+
+def hand_capsules(model) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Capsules inside the flat mean hand, one per bone, for the optimisation's
+    object-in-hand term (the exact test is :func:`object_in_hand`).
+
+    Returns ``joint`` (C,) int64 (the joint each capsule moves with), ``a``, ``b`` (C, 3)
+    end points in the rest frame, metres, and ``radius`` (C,) metres. Bones: each finger
+    joint to the next joint of its chain, the last joint to its fingertip vertex (pulled
+    back by the radius), and the wrist to the four finger MCPs and the thumb CMC (from a
+    quarter of the way, moving with the wrist). Radius: CAPSULE_SHRINK times the smallest
+    distance to the bone of the vertices skinned mostly to its joint that project onto its
+    middle 80 % (for the wrist bones: the wrist vertices nearest that bone).
+    """
+    v = model.v_template.detach().cpu().double().numpy()
+    rest = model.rest_joints()[0].detach().cpu().double().numpy()
+    tips = model.fingertip_ids.cpu().numpy()
+    owner = model.weights.detach().cpu().numpy().argmax(axis=1)
+    bones = []
+    for name, joints in asset.DIGIT_JOINTS.items():
+        chain = list(joints)
+        tip = v[tips[asset.TIP_ORDER.index(name)]]
+        for k, j in enumerate(chain):
+            end = rest[chain[k + 1]] if k + 1 < len(chain) else tip
+            bones.append((j, rest[j], end, k + 1 == len(chain)))
+    for j in (1, 4, 7, 10, 13):
+        bones.append((0, rest[0] + 0.25 * (rest[j] - rest[0]), rest[j], False))
+    palm_bones = [k for k, bone in enumerate(bones) if bone[0] == 0]
+
+    def seg_dist(p, a, b):
+        ab = b - a
+        t = np.clip(((p - a) @ ab) / (ab @ ab), 0.0, 1.0)
+        return np.linalg.norm(p - (a + t[:, None] * ab), axis=1), ((p - a) @ ab) / (ab @ ab)
+
+    wrist_v = v[owner == 0]
+    wrist_near = np.argmin(
+        np.stack([seg_dist(wrist_v, bones[k][1], bones[k][2])[0] for k in palm_bones]), axis=0
+    )
+    out_j, out_a, out_b, out_r = [], [], [], []
+    for k, (j, a, b, is_tip) in enumerate(bones):
+        pts = v[owner == j] if j != 0 else wrist_v[wrist_near == palm_bones.index(k)]
+        d, t = seg_dist(pts, a, b)
+        mid = (t > 0.1) & (t < 0.9)
+        if not mid.any():
+            continue
+        r = CAPSULE_SHRINK * float(d[mid].min())
+        if is_tip:  # the round end must stay inside the fingertip
+            b = b - r * (b - a) / np.linalg.norm(b - a)
+        out_j.append(j)
+        out_a.append(a)
+        out_b.append(b)
+        out_r.append(r)
+    return np.array(out_j, np.int64), np.array(out_a), np.array(out_b), np.array(out_r)
 
 
 def _depth(joint: int) -> int:
@@ -522,12 +614,14 @@ class RayParity:
     bounding boxes on a 2-D grid per axis. Exact up to rays grazing an edge or a vertex
     (measure zero; the vote absorbs a single such axis)."""
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, cell: float | None = None) -> None:
         self.tri = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)]  # (F, 3, 3)
         lo = self.tri.reshape(-1, 3).min(axis=0)
         hi = self.tri.reshape(-1, 3).max(axis=0)
         ext = self.tri.max(axis=1) - self.tri.min(axis=1)
-        self.cell = float(max(np.median(ext.max(axis=1)), float(np.max(hi - lo)) / 256, 1e-5))
+        if cell is None:  # bucket size: a typical triangle, at most 256 buckets across
+            cell = max(np.median(ext.max(axis=1)), float(np.max(hi - lo)) / 256, 1e-5)
+        self.cell = float(cell)
         self.lo = lo
         self.buckets = [self._bucket(axis) for axis in range(3)]
 
@@ -588,6 +682,197 @@ class RayParity:
         return crossings % 2
 
 
+def winding_number(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Generalised winding number (n,) of the closed mesh (vertices (V, 3), faces (F, 3)) at
+    points (n, 3) (Van Oosterom & Strackee solid angles): 1 inside, 0 outside. The slow,
+    exact reference for containment (one point at a time)."""
+    tri = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)]
+    out = np.empty(len(points))
+    for k, p in enumerate(np.asarray(points, np.float64)):
+        a, b, c = (tri - p).transpose(1, 0, 2)
+        la, lb, lc = (np.linalg.norm(x, axis=1) for x in (a, b, c))
+        num = np.einsum("ij,ij->i", a, np.cross(b, c))
+        den = (
+            la * lb * lc
+            + np.einsum("ij,ij->i", a, b) * lc
+            + np.einsum("ij,ij->i", b, c) * la
+            + np.einsum("ij,ij->i", c, a) * lb
+        )
+        out[k] = 2 * np.arctan2(num, den).sum() / (4 * np.pi)
+    return out
+
+
+_RADII: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def hand_interior_radii(model) -> np.ndarray:
+    """Per-vertex bounds (V',) metres (V' = the closed surface's vertices,
+    ``HandModel.closed_vertices``): a point inside the hand whose nearest hand vertex is ``i``
+    lies within ``radii[i]`` of it. Exact for the flat closed template, times INTERIOR_MARGIN
+    for shape and pose: within the Voronoi cell of vertex ``i`` the distance to ``i`` peaks,
+    over the solid, at a Voronoi vertex inside it (the circumcentre of a Delaunay tetrahedron
+    of the vertices, equidistant from its four corners) or on the surface (there within
+    ``L / sqrt(3)`` of a corner of its triangle, ``L`` the longest edge). Object samples
+    outside these balls are outside the hand."""
+    if model not in _RADII:
+        _RADII[model] = _hand_interior_radii(model)
+    return _RADII[model]
+
+
+def _hand_interior_radii(model) -> np.ndarray:
+    from scipy.spatial import Delaunay
+
+    v = model.closed_vertices(model.v_template.detach().cpu().double().numpy())
+    faces = model.closed_faces.cpu().numpy()
+    simplices = Delaunay(v).simplices
+    tet = v[simplices]  # (T, 4, 3)
+    # circumcentre c of each tetrahedron: 2 (p_i - p_0) . c = |p_i|^2 - |p_0|^2, i = 1..3
+    a = 2 * (tet[:, 1:] - tet[:, :1])
+    rhs = (tet[:, 1:] ** 2).sum(-1) - (tet[:, :1] ** 2).sum(-1)
+    ok = np.abs(np.linalg.det(a)) > 1e-18
+    centre = np.linalg.solve(a[ok], rhs[ok][..., None])[..., 0]
+    radius = np.linalg.norm(centre - tet[ok][:, 0], axis=1)
+    inside = RayParity(v, faces).contains(centre)
+    tri = v[faces]
+    surface = float(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max()) / math.sqrt(3)
+    radii = np.full(len(v), surface)
+    np.maximum.at(radii, simplices[ok][inside].reshape(-1), np.repeat(radius[inside], 4))
+    return radii * INTERIOR_MARGIN
+
+
+def object_samples(area_vertices: np.ndarray, faces: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """(S, 3) points of the object surface for the object-in-hand test: area-weighted
+    uniform samples from ``rng``, one per SAMPLE_SPACING_M squared of surface (at most
+    MAX_OBJECT_SAMPLES). The depth they measure can fall short of the surface's deepest point
+    by the distance from it to the nearest sample (about a spacing)."""
+    tri = np.asarray(area_vertices, np.float64)[np.asarray(faces, np.int64)]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
+    count = int(min(MAX_OBJECT_SAMPLES, max(256, math.ceil(area / SAMPLE_SPACING_M**2))))
+    return _seed_points(area_vertices, faces, None, rng, count)[0]
+
+
+def _mesh_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
+                   upper: np.ndarray) -> np.ndarray:
+    """Exact distances (k,) from points (k, 3) to the triangle mesh (vertices (V, 3), faces
+    (F, 3)), given upper bounds ``upper`` (k,) (e.g. the nearest-vertex distance).
+
+    A triangle T can hold the closest point only if ``max_i |p - v_i| - L_T <= upper``
+    (``L_T`` its longest edge, the triangle's diameter: every point of T lies within ``L_T``
+    of each of its corners); only those pairs go to trimesh's exact point-triangle test."""
+    tri = vertices[faces]  # (F, 3, 3)
+    longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
+    out = np.empty(len(points))
+    for s in range(0, len(points), 256):  # (chunk, F) bounds at a time
+        p, up = points[s : s + 256], upper[s : s + 256]
+        corner = np.linalg.norm(p[:, None] - vertices[None], axis=2)  # (k, V)
+        bound = corner[:, faces].max(axis=2) - longest[None]  # (k, F)
+        pi, ti = np.nonzero(bound <= up[:, None] + 1e-12)
+        closest = trimesh.triangles.closest_point(tri[ti], p[pi])
+        d = np.linalg.norm(closest - p[pi], axis=1)
+        best = np.full(len(p), np.inf)
+        np.minimum.at(best, pi, d)
+        out[s : s + 256] = np.minimum(best, up)
+    return out
+
+
+def object_in_hand(
+    hand_vertices: np.ndarray,
+    hand_faces: np.ndarray,
+    samples: np.ndarray,
+    samples_tree: cKDTree,
+    radii: np.ndarray,
+    exact_below: float = np.inf,
+) -> tuple[np.ndarray, np.ndarray]:
+    """How deep the object reaches into each hand: exact for the given object samples.
+
+    hand_vertices : (n, V, 3) closed hand surfaces (``HandModel.closed_vertices``), metres;
+    hand_faces : (F, 3) their faces (``HandModel.closed_faces``); samples : (S, 3) object
+    surface points with ``samples_tree`` their KD-tree; radii : (V,) :func:`hand_interior_radii`.
+    Returns ``depth`` (n,) metres, the largest distance from an object sample inside the
+    hand to the hand surface (0 when none is inside), and ``inside`` (n,) int64 samples
+    inside. Samples farther from their nearest hand vertex ``i`` than ``radii[i]`` are
+    outside; the rest are tested by ray parity against the hand (all hands in one
+    :class:`RayParity`, each hand moved by its own offset along the diagonal so that no axis
+    ray meets another hand; the other two axes are asked only where the x-ray says inside,
+    which differs from the full vote only for rays that graze an edge),
+    and depths are exact distances (:func:`_mesh_distance`) of the inside samples that can
+    be deepest (nearest-vertex distance within the longest edge of the largest). A hand
+    whose lower bound (largest nearest-vertex distance minus the longest edge) exceeds
+    ``exact_below`` metres gets that lower bound instead (it is deeper than that for sure).
+    Its slow reference is :func:`object_in_hand_ref`, tested equal.
+    """
+    n, nv, _ = hand_vertices.shape
+    hand_vertices = np.asarray(hand_vertices, np.float64)
+    faces = np.asarray(hand_faces, np.int64)
+    radius = float(radii.max())
+    spread = float(np.ptp(hand_vertices.reshape(-1, 3), axis=0).max()) + 4 * radius + 1.0
+    pts, owner, vdist = [], [], []
+    for h in range(n):
+        v = hand_vertices[h]
+        centre = 0.5 * (v.min(axis=0) + v.max(axis=0))
+        reach = float(np.linalg.norm(v - centre, axis=1).max()) + radius
+        near = np.asarray(samples_tree.query_ball_point(centre, reach), np.int64)
+        if len(near) == 0:
+            continue
+        d, nearest = cKDTree(v).query(samples[near], distance_upper_bound=radius)
+        keep = np.isfinite(d)
+        keep[keep] = d[keep] <= radii[nearest[keep]]
+        pts.append(samples[near[keep]])
+        owner.append(np.full(int(keep.sum()), h))
+        vdist.append(d[keep])
+    depth = np.zeros(n)
+    inside_count = np.zeros(n, np.int64)
+    if not pts or sum(len(p) for p in pts) == 0:
+        return depth, inside_count
+    pts, owner, vdist = np.concatenate(pts), np.concatenate(owner), np.concatenate(vdist)
+    offset = np.arange(n)[:, None] * spread * np.ones(3)  # (n, 3) along the diagonal
+    all_v = (hand_vertices + offset[:, None]).reshape(-1, 3)
+    all_f = (faces[None] + nv * np.arange(n)[:, None, None]).reshape(-1, 3)
+    tri = hand_vertices[0][faces]
+    cell = PARITY_CELL_FRACTION * float(np.median(np.ptp(tri, axis=1).max(axis=1)))
+    parity = RayParity(all_v, all_f, cell=cell)
+    moved = pts + offset[owner]
+    inside = parity._parity(moved, 0).astype(bool)
+    inside[inside] = parity.contains(moved[inside])
+    inside_count = np.bincount(owner[inside], minlength=n).astype(np.int64)
+    for h in np.flatnonzero(inside_count):
+        sel = inside & (owner == h)
+        p, up = pts[sel], vdist[sel]
+        v = hand_vertices[h]
+        longest = float(np.linalg.norm(v[faces] - v[np.roll(faces, 1, axis=1)], axis=2).max())
+        if up.max() - longest > exact_below:
+            depth[h] = up.max() - longest
+            continue
+        # branch and bound: exact distances in descending order of the upper bound, until
+        # no remaining sample's upper bound can beat the deepest exact one
+        order = np.argsort(-up, kind="stable")
+        best = 0.0
+        for s in range(0, len(order), 32):
+            chunk = order[s : s + 32]
+            if up[chunk[0]] <= best:
+                break
+            best = max(best, float(_mesh_distance(p[chunk], v, faces, up[chunk]).max()))
+        depth[h] = best
+    return depth, inside_count
+
+
+def object_in_hand_ref(
+    hand_vertices: np.ndarray, hand_faces: np.ndarray, samples: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Slow reference of :func:`object_in_hand`: every sample, containment by the winding
+    number, depth by trimesh's closest point on the hand."""
+    n = len(hand_vertices)
+    depth, count = np.zeros(n), np.zeros(n, np.int64)
+    for h in range(n):
+        v = np.asarray(hand_vertices[h], np.float64)
+        inside = winding_number(v, hand_faces, samples) > 0.5
+        count[h] = int(inside.sum())
+        if count[h]:
+            mesh = trimesh.Trimesh(v, hand_faces, process=False)
+            depth[h] = trimesh.proximity.closest_point(mesh, samples[inside])[1].max()
+    return depth, count
+
+
 @dataclass(frozen=True)
 class HandMeasures:
     """Exact per-hand measurements (n hands) used for acceptance.
@@ -598,6 +883,9 @@ class HandMeasures:
     group_contacts : (n, 6) int64   the same per GROUP_NAMES group
     region : (n,) int64             vertices within REGION_DISTANCE_M of the region faces
     facing : (n,) float64           a_h . unit(nearest surface point - palm centre)
+    object_in_hand_mm : (n,) float64  deepest object surface sample inside the closed hand,
+                                    mm (:func:`object_in_hand`); NaN where not measured
+    object_inside : (n,) int64      object samples inside the hand (-1 where not measured)
     """
 
     penetration_mm: np.ndarray
@@ -606,6 +894,34 @@ class HandMeasures:
     group_contacts: np.ndarray
     region: np.ndarray
     facing: np.ndarray
+    object_in_hand_mm: np.ndarray | None = None
+    object_inside: np.ndarray | None = None
+
+
+def with_object_in_hand(
+    m: HandMeasures,
+    closed_vertices: np.ndarray,
+    hand_faces: np.ndarray,
+    radii: np.ndarray,
+    surface: _Surface,
+    which: np.ndarray | None = None,
+    exact_below: float = np.inf,
+) -> HandMeasures:
+    """``m`` with ``object_in_hand_mm`` / ``object_inside`` measured (:func:`object_in_hand`)
+    for the hands selected by ``which`` (n,) bool (all when None); NaN / -1 for the others.
+    closed_vertices : (n, V', 3) closed hand surfaces; hand_faces, radii : of the closed hand;
+    exact_below : metres, see :func:`object_in_hand`."""
+    n = len(closed_vertices)
+    which = np.ones(n, bool) if which is None else np.asarray(which, bool)
+    depth = np.full(n, np.nan)
+    count = np.full(n, -1, np.int64)
+    if which.any():
+        d, c = object_in_hand(
+            closed_vertices[which], hand_faces, surface.samples, surface.samples_tree, radii,
+            exact_below,
+        )
+        depth[which], count[which] = d * 1e3, c
+    return dataclasses.replace(m, object_in_hand_mm=depth, object_inside=count)
 
 
 class _Surface:
@@ -620,8 +936,12 @@ class _Surface:
         normals=None,
         pitch=0.002,
         index: SurfaceIndex | None = None,
+        samples: np.ndarray | None = None,
     ):
         self.pitch = float(pitch)
+        # object surface points for the object-in-hand test (object_samples, or the cloud)
+        self.samples = np.asarray(points if samples is None else samples, np.float64)
+        self.samples_tree = cKDTree(self.samples)
         if vertices is not None:
             import trimesh
 
@@ -749,15 +1069,29 @@ def region_contact_share(
 
 
 def accepted_mask(
-    m: HandMeasures, n_vertices: int, max_penetration_mm: float, min_contacts: int
+    m: HandMeasures,
+    n_vertices: int,
+    max_penetration_mm: float,
+    min_contacts: int,
+    max_object_in_hand_mm: float = np.inf,
 ) -> np.ndarray:
-    """(n,) bool: penetration <= max_penetration_mm, inside vertices <= MAX_INSIDE_FRACTION
-    of the vertices, contacts >= min_contacts, the thumb and another finger in contact, and
-    the palm facing the object (a_h . direction to the nearest surface point >= MIN_FACING)."""
+    """(n,) bool: penetration (hand in object) <= max_penetration_mm, object in hand <=
+    max_object_in_hand_mm (not tested when infinite; a hand not measured fails a finite
+    bound), inside vertices <= MAX_INSIDE_FRACTION of the vertices, contacts >=
+    min_contacts, the thumb and another finger in contact, and the palm facing the object
+    (a_h . direction to the nearest surface point >= MIN_FACING)."""
     thumb = m.group_contacts[:, GROUP_NAMES.index("thumb")] > 0
     other = (m.group_contacts[:, 1:5] > 0).any(axis=1)
+    if np.isfinite(max_object_in_hand_mm):
+        if m.object_in_hand_mm is None:
+            raise ConfigError("accepted_mask: a finite max_object_in_hand_mm needs measures "
+                              "with object_in_hand_mm (with_object_in_hand)")
+        two_way = m.object_in_hand_mm <= max_object_in_hand_mm
+    else:
+        two_way = np.ones(len(m.penetration_mm), bool)
     return (
-        (m.penetration_mm <= max_penetration_mm)
+        two_way
+        & (m.penetration_mm <= max_penetration_mm)
         & (m.inside <= MAX_INSIDE_FRACTION * n_vertices)
         & (m.contacts >= min_contacts)
         & thumb
@@ -830,6 +1164,7 @@ class _Problem:
         device: str,
         seeds: tuple[np.ndarray, np.ndarray],
         surface_samples: np.ndarray,
+        object_samples: np.ndarray | None = None,
     ):
         self.model = model
         self.sdf = sdf
@@ -846,6 +1181,18 @@ class _Problem:
         self.surface_samples = surface_samples
         ids, cand, valid = optimisation_ids(model)
         self.fast = FastHand(model, ids)
+        # the object-in-hand term: object samples against capsules inside the hand
+        self.obj_samples = object_samples
+        if object_samples is not None:
+            self.pool_points = object_samples[::CAPSULE_STRIDE]
+            self.pool_tree = cKDTree(self.pool_points)
+        cap_j, cap_a, cap_b, cap_r = hand_capsules(model)
+        rest = model.rest_joints()[0].detach().cpu().double().numpy()
+        self.cap_joint = torch.as_tensor(cap_j, device=device)
+        self.cap_a = torch.as_tensor(cap_a - rest[cap_j], device=device).to(dt)
+        self.cap_b = torch.as_tensor(cap_b - rest[cap_j], device=device).to(dt)
+        self.cap_r = torch.as_tensor(cap_r, device=device).to(dt)
+        self.cap_r_np = cap_r
         self.cand_ids = torch.as_tensor(cand, device=device)
         self.cand_valid = torch.as_tensor(valid, device=device)
         self.group_w = torch.tensor(GROUP_WEIGHTS, device=device, dtype=dt)
@@ -876,9 +1223,17 @@ class _Problem:
         return out
 
 
-def _initialise(problem: _Problem, rng: np.random.Generator, b: int):
+def sample_betas(rng: np.random.Generator, n: int, n_betas: int, scale: float) -> np.ndarray:
+    """(n, n_betas) float64 hand shapes: ``scale * clip(N(0, I), -BETA_CLIP, BETA_CLIP)``.
+    MANO's betas are PCA coefficients in units of one SD of its scanned shape space; the open
+    asset's are built so that one unit is about one population SD (docs/hand.md), so the same
+    draw suits both. ``scale = 0`` gives the mean hand (the draw is still taken)."""
+    return scale * np.clip(rng.standard_normal((n, n_betas)), -BETA_CLIP, BETA_CLIP)
+
+
+def _initialise(problem: _Problem, rng: np.random.Generator, b: int, betas_scale: float = 0.0):
     """Initial (local angles (b, 15, 3), rotation (b, 3, 3), translation (b, 3), prototype
-    index (b,)), all numpy float64, object frame."""
+    index (b,), betas (b, n_betas)), all numpy float64, object frame."""
     model = problem.model
     k = rng.integers(0, len(problem.seed_points), size=b)
     p, n = problem.seed_points[k], problem.seed_normals[k]
@@ -887,11 +1242,15 @@ def _initialise(problem: _Problem, rng: np.random.Generator, b: int):
     roll = rng.uniform(0.0, 2 * math.pi, size=b)
     across = rng.random(b) < AXIS_ROLL_FRACTION
     flip = rng.random(b) < 0.5
+    betas = sample_betas(rng, b, model.n_betas, betas_scale)
     local = problem.protos_local[proto]
     # hand-frame palm centre, approach and distal direction of each prototype
     with torch.no_grad():
         pose = torch.as_tensor(_local_to_pose(local, model.joint_limits.frames))
-        out = model.forward(pose=pose.reshape(b, 45).to(model.v_template))
+        out = model.forward(
+            pose=pose.reshape(b, 45).to(model.v_template),
+            betas=torch.as_tensor(betas).to(model.v_template),
+        )
         a_h = model.approach(out.vertices).cpu().double().numpy()
         palm_v = out.vertices[:, model.faces[model.palm_faces].reshape(-1)]
         centre = palm_v.mean(dim=1).cpu().double().numpy()
@@ -912,7 +1271,7 @@ def _initialise(problem: _Problem, rng: np.random.Generator, b: int):
     angle = np.where(across & good, aligned + rng.normal(0.0, 0.15, size=b), roll)
     rot = _axis_rotation(n, angle) @ rot
     transl = p + n * standoff[:, None] - np.einsum("nij,nj->ni", rot, centre)
-    return local, rot, transl, proto
+    return local, rot, transl, proto, betas
 
 
 def _rotation_between_batch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -934,13 +1293,59 @@ def _softmin(x: torch.Tensor, tau: float, mask: torch.Tensor | None = None, dim:
     return -tau * torch.logsumexp(-x / tau, dim=dim)
 
 
-def _energy(problem: _Problem, logits, r6, transl, use_region: bool):
+def _capsules_posed(problem: _Problem, rots, trans, rot, transl):
+    """Capsule end points (B, C, 3) x 2, object frame, from FastHand's joint rotations
+    (B, 16, 3, 3) and posed joints (B, 16, 3), and object_from_hand rot (B, 3, 3), transl."""
+    j = problem.cap_joint
+    ends = []
+    for rel in (problem.cap_a, problem.cap_b):
+        hand = torch.einsum("ncij,cj->nci", rots[:, j], rel) + trans[:, j]
+        ends.append(torch.einsum("nij,ncj->nci", rot, hand) + transl[:, None])
+    return ends
+
+
+def _capsule_depth(points, a, b, radius):
+    """Depth (B, K) metres of points (B, K, 3) inside the deepest of the capsules (a, b
+    (B, C, 3), radius (C,)); negative outside all of them."""
+    ab = b - a  # (B, C, 3)
+    ap = points[:, :, None] - a[:, None]  # (B, K, C, 3)
+    t = ((ap * ab[:, None]).sum(-1) / (ab * ab).sum(-1)[:, None].clamp_min(1e-12)).clamp(0, 1)
+    d = (ap - t[..., None] * ab[:, None]).norm(dim=-1)
+    return (radius - d).max(dim=-1).values
+
+
+def _capsule_pool(problem: _Problem, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(B, P, 3) the CAPSULE_POOL object samples (every CAPSULE_STRIDE-th) nearest to each
+    hand's capsule centre of mass (capsules a, b (B, C, 3)): the candidates of one batch."""
+    centre = (0.5 * (a + b)).mean(dim=1).detach().cpu().double().numpy()
+    k = min(CAPSULE_POOL, len(problem.pool_points))
+    _, idx = problem.pool_tree.query(centre, k=k)
+    idx = np.asarray(idx).reshape(len(centre), k)
+    return torch.as_tensor(problem.pool_points[idx], dtype=a.dtype, device=a.device)
+
+
+def _capsule_samples(problem: _Problem, pool, a, b):
+    """For each hand, the CAPSULE_SAMPLES pool points (B, P, 3) deepest in (or nearest to)
+    its capsules (a, b (B, C, 3)): (B, K, 3)."""
+    with torch.no_grad():
+        depth = _capsule_depth(pool, a, b, problem.cap_r)
+        top = depth.topk(min(CAPSULE_SAMPLES, pool.shape[1]), dim=1).indices
+    return torch.gather(pool, 1, top[..., None].expand(-1, -1, 3))
+
+
+def _energy(problem: _Problem, logits, r6, transl, use_region: bool, shaped=None, held=None):
     """Total energy (B,), MANO pose (B, 45) and rotation (B, 3, 3) object_from_hand, with the
-    optimisation subset's vertices posed by :class:`FastHand`."""
+    optimisation subset's vertices posed by :class:`FastHand` for ``shaped``
+    (``FastHand.shaped(betas)``; the mean hand when None). ``held``: object samples
+    (B, K, 3) for the object-in-hand term (none when None)."""
     local = problem.lo + (problem.hi - problem.lo) * torch.sigmoid(logits)  # (B, 15, 3)
     pose = torch.einsum("jab,njb->nja", problem.frames, local).reshape(-1, 45)
     rot = rotation_6d_to_matrix(r6)
-    verts = torch.einsum("nij,nvj->nvi", rot, problem.fast.vertices(pose)) + transl[:, None]
+    if shaped is None:
+        b = pose.shape[0]
+        shaped = (problem.fast.v.expand(b, -1, -1), problem.fast.joints.expand(b, -1, -1))
+    hand_v, rots, trans = problem.fast.pose(pose, shaped)
+    verts = torch.einsum("nij,nvj->nvi", rot, hand_v) + transl[:, None]
     sdf = problem.query(verts)  # (B, S) metres
     sdf_mm = sdf * 1e3
     depth = torch.relu(-sdf_mm)
@@ -962,11 +1367,15 @@ def _energy(problem: _Problem, logits, r6, transl, use_region: bool):
     d2 = ((local[:, None] - problem.protos[None]) ** 2).sum(dim=(2, 3))  # (B, K)
     prior = _softmin(d2, POSE_TAU_RAD2)
     total = WEIGHTS["contact"] * contact + WEIGHTS["penetration"] * pen + WEIGHTS["pose"] * prior
+    if held is not None:  # object samples inside the hand's capsules
+        a, b = _capsules_posed(problem, rots, trans, rot, transl)
+        inner = torch.relu(_capsule_depth(held, a, b, problem.cap_r) * 1e3)
+        total = total + WEIGHTS["object_in_hand"] * (inner + inner * inner).sum(dim=1)
     if use_region:
         touching = torch.exp(-cand.abs() / SOFTMIN_TAU_MM) * problem.cand_valid[None]
         outside = (touching * torch.relu(reg - OUTSIDE_SLACK_MM)).sum(dim=(1, 2))
         total = total + WEIGHTS["outside"] * outside
-    return total, pose, rot
+    return total, pose, rot, rots, trans
 
 
 class _Adam:
@@ -992,9 +1401,16 @@ class _Adam:
             p.sub_(lr * (m / c1) / ((v / c2).sqrt() + self.eps))
 
 
-def _optimise(problem: _Problem, rng: np.random.Generator, b: int, steps: int, use_region: bool):
+def _optimise(
+    problem: _Problem,
+    rng: np.random.Generator,
+    b: int,
+    steps: int,
+    use_region: bool,
+    betas_scale: float = 0.0,
+):
     """One batch: initialise, run Adam, return numpy results of the final state."""
-    local0, rot0, transl0, proto = _initialise(problem, rng, b)
+    local0, rot0, transl0, proto, betas0 = _initialise(problem, rng, b, betas_scale)
     dt, dev = problem.model.dtype, problem.device
     span = (problem.hi - problem.lo).cpu().double().numpy()
     frac = np.clip((local0 - problem.model.joint_limits.lower) / span, 1e-4, 1 - 1e-4)
@@ -1009,14 +1425,31 @@ def _optimise(problem: _Problem, rng: np.random.Generator, b: int, steps: int, u
     params = [logits, r6, transl]
     rates = [LR["pose"], LR["rot"], LR["transl"]]
     adam = _Adam(params)
+    betas = torch.tensor(betas0, dtype=dt, device=dev)
+    shaped = problem.fast.shaped(betas)
+    held = pool = None
+
+    def refresh_held(rots, trans, rot):
+        nonlocal pool
+        with torch.no_grad():
+            a, b_ = _capsules_posed(problem, rots, trans, rot, transl)
+        if pool is None:
+            pool = _capsule_pool(problem, a, b_)
+        return _capsule_samples(problem, pool, a, b_)
+
     for step in range(steps):
         scale = LR_FINAL + (1 - LR_FINAL) * 0.5 * (1 + math.cos(math.pi * step / max(steps, 1)))
-        energy, *_ = _energy(problem, logits, r6, transl, use_region)
+        energy, _, rot, rots, trans = _energy(problem, logits, r6, transl, use_region, shaped, held)
+        if problem.obj_samples is not None and step % CAPSULE_REFRESH == 0:
+            held = refresh_held(rots, trans, rot)
+            energy, _, rot, rots, trans = _energy(
+                problem, logits, r6, transl, use_region, shaped, held
+            )
         grads = torch.autograd.grad(energy.sum(), params)
         adam.step(grads, [r * scale for r in rates])
     with torch.no_grad():
-        energy, pose, rot = _energy(problem, logits, r6, transl, use_region)
-        out = problem.model.forward(pose=pose)  # every vertex, for the exact acceptance
+        energy, pose, rot, _, _ = _energy(problem, logits, r6, transl, use_region, shaped, held)
+        out = problem.model.forward(pose=pose, betas=betas)  # every vertex, for acceptance
         verts = torch.einsum("nij,nvj->nvi", rot, out.vertices) + transl[:, None]
         keypoints = torch.einsum("nij,nkj->nki", rot, out.keypoints) + transl[:, None]
         approach = problem.model.approach(verts)
@@ -1028,6 +1461,8 @@ def _optimise(problem: _Problem, rng: np.random.Generator, b: int, steps: int, u
         "pose": as_np(pose),
         "rot": as_np(rot),
         "transl_free": as_np(transl),
+        "betas": as_np(betas),
+        "j0": as_np(shaped[1][:, 0]),
         "keypoints": as_np(keypoints),
         "approach": as_np(approach),
         "sdf": as_np(sdf),
@@ -1070,7 +1505,9 @@ def synthesize_hand_grasps(
     points: np.ndarray | None = None,
     normals: np.ndarray | None = None,
     max_penetration_mm: float = 5.0,
+    max_object_in_hand_mm: float = 5.0,
     min_contacts: int = 3,
+    betas_scale: float = 1.0,
     steps: int = 150,
     batch: int = 64,
     rounds: int = 4,
@@ -1091,7 +1528,11 @@ def synthesize_hand_grasps(
         Cloud mode: a surface cloud with outward unit normals (e.g. a completed cloud). The
         field is estimated from it; acceptance is measured against the volume if one is
         also given, else against the cloud (:func:`cloud_signed_distance`).
-    max_penetration_mm, min_contacts : acceptance thresholds (see :func:`accepted_mask`)
+    max_penetration_mm, max_object_in_hand_mm, min_contacts : acceptance thresholds (see
+        :func:`accepted_mask`): hand vertices inside the object, object surface inside the
+        (closed) hand, mm; contact vertices
+    betas_scale : hand shapes, ``betas = betas_scale * clip(N(0, I), +-2)`` per hand
+        (:func:`sample_betas`; 0: every hand the model's mean shape)
     steps, batch, rounds : Adam steps per batch, hands per batch, batches at most
     device : torch device
 
@@ -1107,8 +1548,12 @@ def synthesize_hand_grasps(
             problems.append(f"{name} must be >= 1, got {value}")
     if not max_penetration_mm >= 0:
         problems.append(f"max_penetration_mm must be >= 0, got {max_penetration_mm}")
+    if not max_object_in_hand_mm >= 0:
+        problems.append(f"max_object_in_hand_mm must be >= 0, got {max_object_in_hand_mm}")
     if min_contacts < 0:
         problems.append(f"min_contacts must be >= 0, got {min_contacts}")
+    if not (np.isfinite(betas_scale) and betas_scale >= 0):
+        problems.append(f"betas_scale must be a finite number >= 0, got {betas_scale}")
     cloud = points is not None or normals is not None
     if cloud and (points is None or normals is None):
         problems.append("cloud mode needs both points and normals")
@@ -1137,10 +1582,6 @@ def synthesize_hand_grasps(
         sdf = cloud_sdf(points, normals)
     else:
         sdf = VoxelSDF.from_mesh(volume_vertices, volume_faces)
-    if volume_vertices is not None:
-        surface = _Surface(volume_vertices, volume_faces, pitch=sdf.pitch, index=sdf.surface)
-    else:
-        surface = _Surface(points=points, normals=normals, pitch=sdf.pitch)
     has_region = region_mask is not None and bool(np.asarray(region_mask, bool).any())
     region_grid = region_index = None
     if has_region:
@@ -1158,20 +1599,40 @@ def synthesize_hand_grasps(
     else:
         seeds = _seed_points(volume_vertices, volume_faces, None, rng)
     samples = points if cloud else _seed_points(volume_vertices, volume_faces, None, rng)[0]
-    problem = _Problem(model, sdf, region_grid if use_region else None, device, seeds, samples)
+    t0 = time.perf_counter()
+    if volume_vertices is not None:
+        surface = _Surface(
+            volume_vertices, volume_faces, pitch=sdf.pitch, index=sdf.surface,
+            samples=object_samples(volume_vertices, volume_faces, rng),
+        )
+    else:
+        surface = _Surface(points=points, normals=normals, pitch=sdf.pitch)
+    radii = hand_interior_radii(model)
+    closed_faces = model.closed_faces.cpu().numpy()
+    stats["field_s"] += time.perf_counter() - t0
+    problem = _Problem(
+        model, sdf, region_grid if use_region else None, device, seeds, samples, surface.samples
+    )
     groups = vertex_groups(model)
     palm_ids = model.faces[model.palm_faces].reshape(-1).cpu().numpy()
 
     kept: list[dict[str, np.ndarray]] = []
     n_accepted = n_tried = 0
-    reasons = {"penetration": 0, "inside": 0, "contacts": 0, "thumb_finger": 0, "facing": 0}
+    reasons = {
+        "penetration": 0,
+        "inside": 0,
+        "contacts": 0,
+        "thumb_finger": 0,
+        "facing": 0,
+        "object_in_hand": 0,
+    }
     opt_s = meas_s = 0.0
     threads = torch.get_num_threads()
     torch.set_num_threads(TORCH_THREADS)
     try:  # nothing below draws from torch: every draw is from rng
         for _ in range(rounds):
             t1 = time.perf_counter()
-            res = _optimise(problem, rng, batch, steps, use_region)
+            res = _optimise(problem, rng, batch, steps, use_region, betas_scale)
             t2 = time.perf_counter()
             m = measure_hands(
                 res["vertices"],
@@ -1183,9 +1644,19 @@ def synthesize_hand_grasps(
                 res["vertices"][:, palm_ids].mean(axis=1),
                 res["approach"],
             )
-            meas_s += time.perf_counter() - t2
             opt_s += t2 - t1
             ok = accepted_mask(m, model.n_vertices, max_penetration_mm, min_contacts)
+            # the object inside the hand: measured only for hands that pass everything else
+            m = with_object_in_hand(
+                m, model.closed_vertices(res["vertices"]), closed_faces, radii, surface,
+                which=ok, exact_below=1e-3 * max_object_in_hand_mm,
+            )
+            both = accepted_mask(
+                m, model.n_vertices, max_penetration_mm, min_contacts, max_object_in_hand_mm
+            )
+            reasons["object_in_hand"] += int((ok & ~both).sum())
+            ok = both
+            meas_s += time.perf_counter() - t2
             reasons["penetration"] += int((m.penetration_mm > max_penetration_mm).sum())
             reasons["inside"] += int((m.inside > MAX_INSIDE_FRACTION * model.n_vertices).sum())
             reasons["contacts"] += int((m.contacts < min_contacts).sum())
@@ -1198,6 +1669,7 @@ def synthesize_hand_grasps(
                 {
                     **{k: v[idx] for k, v in res.items()},
                     "penetration_mm": m.penetration_mm[idx],
+                    "object_in_hand_mm": m.object_in_hand_mm[idx],
                     "contacts": m.contacts[idx],
                     "region": m.region[idx],
                     "order": n_tried + idx,
@@ -1215,10 +1687,9 @@ def synthesize_hand_grasps(
     sel = {k: v[order] for k, v in merged.items()}
     n_out = len(order)
     # MANO parameters: object_from_hand rotation about the wrist joint; transl compensates
-    j0 = model.rest_joints()[0, 0].detach().cpu().double().numpy()
     global_orient = _matrix_to_axis_angle(sel["rot"]) if n_out else np.zeros((0, 3))
     transl = (
-        sel["transl_free"] + np.einsum("nij,j->ni", sel["rot"], j0) - j0
+        sel["transl_free"] + np.einsum("nij,nj->ni", sel["rot"], sel["j0"]) - sel["j0"]
         if n_out
         else (np.zeros((0, 3)))
     )
@@ -1235,7 +1706,7 @@ def synthesize_hand_grasps(
             f"in {len(kept)} round(s) of {batch} (rejections: penetration "
             f"{reasons['penetration']}, inside count {reasons['inside']}, contacts "
             f"{reasons['contacts']}, thumb/finger {reasons['thumb_finger']}, facing "
-            f"{reasons['facing']})"
+            f"{reasons['facing']}, object in hand {reasons['object_in_hand']} of the rest)"
         )
     stats.update(
         {
@@ -1254,7 +1725,11 @@ def synthesize_hand_grasps(
         "num": num,
         "prior": bool(prior),
         "max_penetration_mm": float(max_penetration_mm),
+        "max_object_in_hand_mm": float(max_object_in_hand_mm),
+        "object_samples": int(len(surface.samples)),
         "min_contacts": int(min_contacts),
+        "betas_scale": float(betas_scale),
+        "betas_clip": BETA_CLIP,
         "steps": steps,
         "batch": batch,
         "rounds": rounds,
@@ -1272,13 +1747,14 @@ def synthesize_hand_grasps(
     nv = model.n_vertices
     return HandGrasps(
         pose=sel["pose"].astype(f32).reshape(n_out, 45),
-        betas=np.zeros((n_out, model.n_betas), f32),
+        betas=sel["betas"].astype(f32).reshape(n_out, model.n_betas),
         global_orient=np.asarray(global_orient, f32).reshape(n_out, 3),
         transl=np.asarray(transl, f32).reshape(n_out, 3),
         vertices=sel["vertices"].astype(f32).reshape(n_out, nv, 3),
         keypoints=sel["keypoints"].astype(f32).reshape(n_out, 21, 3),
         approach=sel["approach"].astype(f32).reshape(n_out, 3),
         penetration_mm=sel["penetration_mm"].astype(f32),
+        object_in_hand_mm=sel["object_in_hand_mm"].astype(f32),
         contact_vertices=sel["contacts"].astype(np.int64),
         region_vertices=sel["region"].astype(np.int64),
         energy=sel["energy"].astype(f32),
@@ -1350,9 +1826,10 @@ def save_hand_grasps_figure(
                 ax.quiver(*c, *(0.05 * hands.approach[col]), color="navy", linewidth=1.5)
                 pts = np.concatenate([pts, v])
                 ax.set_title(
-                    f"{title} #{col}: {hands.penetration_mm[col]:.1f} mm deep, "
+                    f"{title} #{col}: {hands.penetration_mm[col]:.1f} mm hand in object, "
+                    f"{hands.object_in_hand_mm[col]:.1f} mm object in hand, "
                     f"{hands.region_vertices[col]} on region",
-                    fontsize=8,
+                    fontsize=7,
                 )
             centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
             half = 0.5 * float((pts.max(axis=0) - pts.min(axis=0)).max())

@@ -8,21 +8,34 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from scipy.spatial import cKDTree
 
 from cograsp.config import build_config
 from cograsp.datagen.hand_grasps import (
+    BETA_CLIP,
     CONTACT_DISTANCE_M,
     FastHand,
     HandGrasps,
     RayParity,
+    _Surface,
+    accepted_mask,
     cloud_sdf,
     cloud_signed_distance,
+    hand_capsules,
+    hand_interior_radii,
     hand_point_ids,
+    measure_hands,
+    object_in_hand,
+    object_in_hand_ref,
+    object_samples,
     optimisation_ids,
     region_contact_share,
+    sample_betas,
     synthesize_hand_grasps,
     trilinear_torch,
     trilinear_torch_ref,
+    vertex_groups,
+    with_object_in_hand,
 )
 from cograsp.datagen.hand_model import HandModel
 from cograsp.datagen.sdf import VoxelSDF
@@ -174,11 +187,131 @@ def test_fast_hand_equals_forward(model):
     assert np.all(np.diff(ids) > 0) and valid.any(axis=1).all()
     assert np.all(cand[valid] < len(ids))
     fast = FastHand(model, ids)
-    pose = torch.as_tensor(
-        model.joint_limits.sample(np.random.default_rng(1), 6), dtype=model.dtype
-    )
+    rng = np.random.default_rng(1)
+    pose = torch.as_tensor(model.joint_limits.sample(rng, 6), dtype=model.dtype)
     ref = model.forward(pose=pose).vertices[:, torch.as_tensor(ids)]
     torch.testing.assert_close(fast.vertices(pose), ref, atol=1e-6, rtol=0)
+    betas = torch.as_tensor(sample_betas(rng, 6, model.n_betas, 1.0), dtype=model.dtype)
+    out = model.forward(pose=pose, betas=betas)
+    torch.testing.assert_close(
+        fast.vertices(pose, betas), out.vertices[:, torch.as_tensor(ids)], atol=1e-6, rtol=0
+    )
+    _, rots, joints = fast.pose(pose, fast.shaped(betas))
+    torch.testing.assert_close(joints, out.joints, atol=1e-6, rtol=0)
+    torch.testing.assert_close(rots, out.joint_transforms[..., :3, :3], atol=1e-6, rtol=0)
+
+
+def _posed_hands(model, n, rng, betas_scale=1.0):
+    """(n, V', 3) closed hand surfaces at random poses within the limits and random betas,
+    at zero global orientation and translation (float64 numpy)."""
+    pose = torch.as_tensor(model.joint_limits.sample(rng, n), dtype=model.dtype)
+    betas = torch.as_tensor(sample_betas(rng, n, model.n_betas, betas_scale), dtype=model.dtype)
+    v = model.forward(pose=pose, betas=betas).vertices.double().numpy()
+    return model.closed_vertices(v)
+
+
+def test_hand_capsules_lie_inside_the_hand(model):
+    joint, a, b, radius = hand_capsules(model)
+    assert len(joint) == 20 and np.all(radius > 0.002)
+    rng = np.random.default_rng(2)
+    v = model.closed_vertices(model.v_template.double().numpy())
+    pts = []
+    for k in range(len(joint)):  # uniform in each capsule's cylinder and caps
+        t = rng.random(300)
+        d = rng.normal(size=(300, 3))
+        d *= (radius[k] * rng.random(300) ** (1 / 3) / np.linalg.norm(d, axis=1))[:, None]
+        pts.append(a[k] + t[:, None] * (b[k] - a[k]) + d)
+    inside = RayParity(v, model.closed_faces.numpy()).contains(np.concatenate(pts))
+    assert inside.mean() >= 0.999, inside.mean()
+
+
+def test_interior_radii_bound_the_posed_hands(model):
+    """Every point inside a posed, shaped hand (betas at the clip) lies within radii[i] of
+    its nearest hand vertex i (the bound object_in_hand prefilters with)."""
+    radii = hand_interior_radii(model)
+    faces = model.closed_faces.numpy()
+    rng = np.random.default_rng(3)
+    hands = _posed_hands(model, 2, rng)
+    extreme = model.forward(betas=torch.full((1, model.n_betas), BETA_CLIP, dtype=model.dtype))
+    hands = np.concatenate([hands, model.closed_vertices(extreme.vertices.double().numpy())])
+    for v in hands:
+        lo, hi = v.min(axis=0), v.max(axis=0)
+        grid = np.stack(
+            np.meshgrid(*[np.arange(lo[k], hi[k], 0.002) + 3.1e-4 for k in range(3)],
+                        indexing="ij"), axis=-1).reshape(-1, 3)
+        inner = grid[RayParity(v, faces).contains(grid)]
+        dist, nearest = cKDTree(v).query(inner)
+        assert np.all(dist <= radii[nearest]), (dist / radii[nearest]).max()
+
+
+def test_object_in_hand_equals_reference(model, builtin_records):
+    """The fast object-in-hand depth (prefilter, batched ray parity, bounded exact distances)
+    equals the slow one (winding number, trimesh closest point) on hands pushed into a mug."""
+    rec = builtin_records["builtin/mug-0"]
+    rng = np.random.default_rng(6)
+    hands = _posed_hands(model, 6, rng)
+    # move each hand so that its palm centre sits on a random point of the mug's surface
+    palm = model.faces[model.palm_faces].reshape(-1).numpy()
+    targets = rec.volume.sample(6, seed=6)
+    hands = hands + (targets - hands[:, palm].mean(axis=1))[:, None]
+    samples = object_samples(rec.volume_vertices, rec.volume_faces, rng)[::4]  # ref is slow
+    faces = model.closed_faces.numpy()
+    fast = object_in_hand(hands, faces, samples, cKDTree(samples), hand_interior_radii(model))
+    ref = object_in_hand_ref(hands, faces, samples)
+    assert (ref[1] > 0).sum() >= 3, ref  # most hands hold part of the mug
+    np.testing.assert_array_equal(fast[1], ref[1])
+    # within 1 um: trimesh's closest point can miss the nearest triangle by a hair; ours
+    # tests every triangle that the bound cannot exclude
+    np.testing.assert_allclose(fast[0], ref[0], atol=1e-6)
+
+
+def _rod_through_the_palm(model):
+    """The flat hand resting palm down 1 mm above a box (its thumb and palm reach lowest),
+    its fingers 1 mm above a second box beyond the thumb's reach, and a 3 mm rod standing on
+    the first box and passing up through the palm 15 mm proximal of the palm centre (so the
+    palm centre is nearest the box below it): closed hand vertices, object vertices, faces."""
+    v = model.closed_vertices(model.v_template.double().numpy())
+    palm = model.faces[model.palm_faces].reshape(-1).numpy()
+    thumb = vertex_groups(model) == 0
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    top = lo[2] - 0.001
+    box = trimesh.creation.box(bounds=[[lo[0] - 0.02, lo[1] - 0.02, top - 0.03],
+                                       [hi[0] + 0.02, hi[1] + 0.02, top]])
+    start = v[: model.n_vertices][thumb, 0].max() + 0.005  # fingers only beyond the thumb
+    fingers = v[v[:, 0] > start]
+    finger_top = fingers[:, 2].min() - 0.001
+    pad = trimesh.creation.box(bounds=[[start, lo[1] - 0.02, finger_top - 0.005],
+                                       [hi[0] + 0.01, hi[1] + 0.02, finger_top]])
+    centre = v[palm].mean(axis=0)
+    x, y = centre[0] - 0.015, centre[1]
+    rod = trimesh.creation.cylinder(radius=0.003, segment=[[x, y, top + 5e-4],
+                                                           [x, y, hi[2] + 0.03]])
+    both = trimesh.util.concatenate([box, pad, rod])
+    return v, np.asarray(both.vertices), np.asarray(both.faces)
+
+
+def test_a_rod_through_the_palm_passes_one_way_and_fails_two_way(model):
+    """The old one-way rule (hand vertices inside the object) accepts a hand pierced by a
+    thin rod; the object-in-hand test rejects it, and the slow reference agrees."""
+    hand, ov, of = _rod_through_the_palm(model)
+    sdf = VoxelSDF.from_mesh(ov, of)
+    surface = _Surface(ov, of, pitch=sdf.pitch, index=sdf.surface,
+                       samples=object_samples(ov, of, np.random.default_rng(0)))
+    verts = hand[None, : model.n_vertices]
+    palm = model.faces[model.palm_faces].reshape(-1).numpy()
+    approach = model.approach(torch.as_tensor(verts)).numpy()
+    m = measure_hands(verts, sdf.query(verts), surface, vertex_groups(model), None,
+                      palm_centres=verts[:, palm].mean(axis=1), approach=approach)
+    assert m.penetration_mm[0] <= 5.0  # the rod is thinner than the allowed depth
+    assert accepted_mask(m, model.n_vertices, 5.0, 3)[0]  # one way: accepted
+    m = with_object_in_hand(m, hand[None], model.closed_faces.numpy(), hand_interior_radii(model),
+                            surface)
+    assert m.object_in_hand_mm[0] > 8.0, m.object_in_hand_mm  # half a palm deep
+    assert not accepted_mask(m, model.n_vertices, 5.0, 3, 5.0)[0]  # two way: rejected
+    rod_xy = hand[palm].mean(0)[:2] - [0.015, 0.0]
+    near = surface.samples[np.linalg.norm(surface.samples[:, :2] - rod_xy, axis=1) < 0.004]
+    ref = object_in_hand_ref(hand[None], model.closed_faces.numpy(), near)
+    np.testing.assert_allclose(ref[0][0] * 1e3, m.object_in_hand_mm[0], atol=1e-6)
 
 
 def test_hand_point_ids(model):
@@ -401,3 +534,39 @@ def test_twenty_hands_on_six_objects(model, six):
     shares = np.array(shares)
     assert np.all(shares[:, 0] >= shares[:, 1] - 0.03), shares
     assert (shares[:, 0] - shares[:, 1]).mean() >= 0.1, shares
+
+
+# --- hand shapes -----------------------------------------------------------------------------
+def test_betas_are_drawn_as_documented():
+    from scipy.stats import norm
+
+    betas = sample_betas(np.random.default_rng(0), 40_000, 10, 1.0)
+    assert np.abs(betas).max() <= BETA_CLIP and np.abs(betas).max() == BETA_CLIP
+    # N(0, 1) clipped at +-2: variance = int_{-2}^{2} x^2 phi(x) dx + 2 * 4 * Phi(-2)
+    x = np.linspace(-BETA_CLIP, BETA_CLIP, 200_001)
+    var = np.trapezoid(x * x * norm.pdf(x), x) + 2 * BETA_CLIP**2 * norm.cdf(-BETA_CLIP)
+    np.testing.assert_allclose(betas.std(axis=0), np.sqrt(var), atol=0.015)
+    np.testing.assert_allclose(betas.mean(axis=0), 0.0, atol=0.02)
+    half = sample_betas(np.random.default_rng(0), 40_000, 10, 0.5)
+    np.testing.assert_allclose(half, 0.5 * betas)
+    assert not sample_betas(np.random.default_rng(0), 5, 10, 0.0).any()
+
+
+def _hand_lengths(model, betas: np.ndarray) -> np.ndarray:
+    """(n,) wrist joint to middle fingertip, metres, of the rest hands with these betas."""
+    out = model.forward(betas=torch.as_tensor(betas, dtype=model.dtype))
+    kp = out.keypoints.double().numpy()
+    return np.linalg.norm(kp[:, 18] - kp[:, 0], axis=1)  # 16 + TIP_ORDER.index("middle")
+
+
+def test_hand_shapes_vary_and_not_at_scale_zero(runs, model, builtin_records):
+    betas = np.concatenate([hg.betas for hg in runs.values()])
+    assert len(betas) >= 40 and np.abs(betas).max() <= BETA_CLIP + 1e-6
+    assert 0.6 <= betas.std() <= 1.1, betas.std()  # clipped N(0, 1): 0.88 before selection
+    lengths = _hand_lengths(model, betas)
+    # betas 0, 1, 3 (size, finger and palm length) move the length by ~10 mm per SD
+    assert 0.004 <= lengths.std() <= 0.015, lengths.std()
+    mean = run(model, builtin_records["builtin/knife-0"], num=3, steps=40, batch=16, rounds=2,
+               betas_scale=0.0)
+    assert mean.n_accepted >= 1 and not mean.betas.any()
+    assert np.ptp(_hand_lengths(model, mean.betas)) == 0.0

@@ -177,8 +177,9 @@ def evaluate_run(run: RunFolder, checkpoint: Path, cfg: Config, *, objects: list
             hand_model, rec.volume_vertices, rec.volume_faces, n_hands,
             rng_for(cfg.run.seed, oid, "evaluate/fresh-hands"), render_vertices=rec.vertices,
             render_faces=rec.faces, region_mask=rec.region_mask if rec.region_mask.any() else None,
-            prior=h.prior, max_penetration_mm=h.max_penetration_mm, min_contacts=h.min_contacts,
-            steps=h.steps, batch=h.batch, rounds=h.rounds)
+            prior=h.prior, max_penetration_mm=h.max_penetration_mm,
+            max_object_in_hand_mm=h.max_object_in_hand_mm, min_contacts=h.min_contacts,
+            betas_scale=h.betas_scale, steps=h.steps, batch=h.batch, rounds=h.rounds)
         if fresh.n_accepted == 0:
             continue
         records.append(eval_object_from_run(
