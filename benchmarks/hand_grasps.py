@@ -17,7 +17,19 @@ unless ``--no-off``, off) and prints:
 - ``contact``: of all kept hands' vertices within 5 mm of the object's surface, the share
   within 5 mm of the region faces (exact distances, trimesh), beside ``area``, the region's
   share of the surface: where the region covers most of the object, ``region`` is high with
-  the prior off too, and ``contact`` tells whether the prior still moves the hand onto it.
+  the prior off too, and ``contact`` tells whether the prior still moves the hand onto it;
+- two-way penetration of the kept hands, mm: ``h-in-o`` the deepest hand vertex inside the
+  object (the synthesiser's exact measure) and ``o-in-h`` the deepest object surface sample
+  inside the closed hand (:func:`object_in_hand` on a fresh draw of samples, seed 1, not the
+  synthesiser's);
+- diversity of the kept hands: ``q std`` the mean over the 45 pose DoF of their standard
+  deviation (rad), ``palm std`` the RMS distance of the palm centres from their mean (mm),
+  ``len std`` the standard deviation of the hand length (wrist joint to middle fingertip of
+  the rest hand with the hand's betas, mm).
+
+``--save DIR`` writes each run's kept hands (vertices, pose, betas, penetration) to
+``DIR/<object>_<prior>.npz``; ``--metrics DIR`` prints the two-way and diversity columns for
+hands saved so, by another version of the synthesiser (before/after comparisons).
 
 Torch runs on one thread inside the synthesiser (``TORCH_THREADS``); medians come last.
 """
@@ -35,6 +47,9 @@ import trimesh
 
 from cograsp.config import build_config
 from cograsp.datagen.hand_grasps import (
+    hand_interior_radii,
+    object_in_hand,
+    object_samples,
     region_contact_share,
     synthesize_hand_grasps,
     trilinear_torch,
@@ -69,6 +84,33 @@ def region_area(rec: ObjectRecord) -> float:
     return float(area[rec.region_mask].sum() / area.sum())
 
 
+def kept_metrics(model, rec: ObjectRecord, vertices, pose, betas, penetration_mm) -> dict:
+    """Two-way penetration (max, mm) and diversity of kept hands (see the module doc)."""
+    from scipy.spatial import cKDTree
+
+    nan = float("nan")
+    if len(vertices) == 0:
+        return {"h_in_o": nan, "o_in_h": nan, "q_std": nan, "palm_std": nan, "len_std": nan}
+    samples = object_samples(rec.volume_vertices, rec.volume_faces, np.random.default_rng(1))
+    closed = model.closed_vertices(np.asarray(vertices, np.float64))
+    depth, _ = object_in_hand(closed, model.closed_faces.numpy(), samples, cKDTree(samples),
+                              hand_interior_radii(model))
+    palm = model.faces[model.palm_faces].reshape(-1).numpy()
+    centres = np.asarray(vertices, np.float64)[:, palm].mean(axis=1)
+    spread = np.sqrt(((centres - centres.mean(axis=0)) ** 2).sum(axis=1).mean())
+    with torch.no_grad():
+        kp = model.forward(betas=torch.as_tensor(np.asarray(betas), dtype=model.dtype)).keypoints
+    length = (kp[:, 18] - kp[:, 0]).norm(dim=1).double().numpy()
+    return {"h_in_o": float(np.max(penetration_mm)), "o_in_h": float(depth.max() * 1e3),
+            "q_std": float(np.asarray(pose).std(axis=0).mean()), "palm_std": float(spread * 1e3),
+            "len_std": float(length.std() * 1e3)}
+
+
+def metrics_row(m: dict) -> str:
+    return (f"{m['h_in_o']:6.1f} {m['o_in_h']:6.1f} {m['q_std']:5.3f} {m['palm_std']:8.1f} "
+            f"{m['len_std']:7.1f}")
+
+
 def sdf_alone(rec: ObjectRecord, n_points: int, chunk: int) -> float:
     """Seconds for ``n_points`` differentiable lookups (forward + backward) in chunks."""
     sdf = VoxelSDF.from_mesh(rec.volume_vertices, rec.volume_faces)
@@ -96,12 +138,29 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=64, help="hands per batch")
     parser.add_argument("--rounds", type=int, default=4, help="batches at most")
     parser.add_argument("--no-off", action="store_true", help="skip the prior-off runs")
+    parser.add_argument("--save", type=Path, help="write the kept hands here (npz per run)")
+    parser.add_argument("--metrics", type=Path, help="only print metrics of hands saved here")
     args = parser.parse_args()
     model = HandModel.default()
+    if args.metrics:
+        print(f"{'object':28s} {'prior':5s} {'h-in-o':>6s} {'o-in-h':>6s} {'q std':>5s} "
+              f"{'palm std':>8s} {'len std':>7s}")
+        with tempfile.TemporaryDirectory() as tmp:
+            for rec in objects(Path(tmp)):
+                for prior in (True,) if args.no_off else (True, False):
+                    f = args.metrics / f"{rec.object_id.replace('/', '_')}_{int(prior)}.npz"
+                    if not f.is_file():
+                        continue
+                    d = np.load(f)
+                    betas = d["betas"] if "betas" in d else np.zeros((len(d["pose"]), model.n_betas))
+                    m = kept_metrics(model, rec, d["vertices"], d["pose"], betas, d["pen"])
+                    print(f"{rec.object_id:28s} {'on' if prior else 'off':5s} {metrics_row(m)}")
+        return
     header = (
         f"{'object':28s} {'prior':5s} {'outcome':9s} {'kept':>4s} {'field':>6s} "
         f"{'opt':>6s} {'meas':>5s} {'acc/s':>6s} {'reject':>6s} {'sdf q':>6s} "
-        f"{'sdf f+b':>7s} {'region':>6s} {'contact':>7s} {'area':>5s}"
+        f"{'sdf f+b':>7s} {'region':>6s} {'contact':>7s} {'area':>5s} "
+        f"{'h-in-o':>6s} {'o-in-h':>6s} {'q std':>5s} {'palm std':>8s} {'len std':>7s}"
     )
     print(header)
     rows = []
@@ -129,12 +188,19 @@ def main() -> None:
                 alone = sdf_alone(rec, s["sdf_points"], args.batch * 500) if prior else float("nan")
                 region = float(np.mean(hg.region_vertices >= 3)) if hg.n_accepted else 0.0
                 contact = contact_share(rec, hg.vertices) if hg.n_accepted else float("nan")
-                rows.append((prior, rate, reject, region, contact))
+                m = kept_metrics(model, rec, hg.vertices, hg.pose, hg.betas, hg.penetration_mm)
+                rows.append((prior, rate, reject, region, contact, m["o_in_h"]))
+                if args.save:
+                    args.save.mkdir(parents=True, exist_ok=True)
+                    np.savez(args.save / f"{rec.object_id.replace('/', '_')}_{int(prior)}.npz",
+                             vertices=hg.vertices, pose=hg.pose, betas=hg.betas,
+                             pen=hg.penetration_mm)
                 print(
                     f"{rec.object_id:28s} {'on' if prior else 'off':5s} {hg.outcome:9s} "
                     f"{hg.n_accepted:4d} {s['field_s']:6.2f} {s['optimise_s']:6.2f} "
                     f"{s['measure_s']:5.2f} {rate:6.1f} {reject:6.2f} {s['sdf_query_s']:6.2f} "
-                    f"{alone:7.2f} {region:6.2f} {contact:7.2f} {region_area(rec):5.2f}",
+                    f"{alone:7.2f} {region:6.2f} {contact:7.2f} {region_area(rec):5.2f} "
+                    f"{metrics_row(m)}",
                     flush=True,
                 )
     for prior in (True, False):
@@ -144,7 +210,8 @@ def main() -> None:
             print(
                 f"{'median':28s} {'on' if prior else 'off':5s} acc/s {med[0]:.1f}  "
                 f"reject {med[1]:.2f}  region {med[2]:.2f} (pooled mean "
-                f"{np.mean([r[3] for r in sel]):.2f})  contact {med[3]:.2f}"
+                f"{np.mean([r[3] for r in sel]):.2f})  contact {med[3]:.2f}  o-in-h max "
+                f"{np.nanmax([r[5] for r in sel]):.1f} mm"
             )
 
 

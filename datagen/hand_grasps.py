@@ -1826,9 +1826,9 @@ def save_hand_grasps_figure(
                 ax.quiver(*c, *(0.05 * hands.approach[col]), color="navy", linewidth=1.5)
                 pts = np.concatenate([pts, v])
                 ax.set_title(
-                    f"{title} #{col}: {hands.penetration_mm[col]:.1f} mm hand in object, "
-                    f"{hands.object_in_hand_mm[col]:.1f} mm object in hand, "
-                    f"{hands.region_vertices[col]} on region",
+                    f"{title} #{col}, {hands.region_vertices[col]} on region\n"
+                    f"hand in object {hands.penetration_mm[col]:.1f} mm, "
+                    f"object in hand {hands.object_in_hand_mm[col]:.1f} mm",
                     fontsize=7,
                 )
             centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
