@@ -17,20 +17,24 @@ Algorithm (:func:`synthesize_hand_grasps`; weights, thresholds and measurements 
    anatomical angles through a sigmoid onto the joint-limit box: limits hold exactly), the
    rotation (6-D representation) and the translation, of the energy
 
-       E = w_c E_contact + w_p E_pen + w_q E_pose + w_o E_outside
+       E = w_c E_contact + w_p E_pen + w_h E_object + w_q E_pose + w_o E_outside
 
    ``E_contact``: per digit group (thumb, index, middle, ring, little, palm) a soft-min over
    the group's palmar vertices of their distance to the surface (prior on: plus their
    distance to the region surface); ``E_pen``: sum over every hand vertex of the depth
-   inside the object; ``E_pose``: soft-min squared distance of the local joint angles to the
-   grasp-type prototypes; ``E_outside`` (prior on only): palmar vertices touching the object
-   away from the region.
+   inside the object; ``E_object``: object surface samples inside capsules inscribed in the
+   hand's bones (:func:`hand_capsules`); ``E_pose``: soft-min squared distance of the local
+   joint angles to the grasp-type prototypes; ``E_outside`` (prior on only): palmar
+   vertices touching the object away from the region.
 4. **Acceptance**, measured exactly against the repaired mesh, not by the SDF
    (:func:`measure_hands`): deepest inside vertex ``<= max_penetration_mm`` (containment by
    ray parity voted over three axes, depth by exact closest point), at most
    ``MAX_INSIDE_FRACTION`` of the vertices inside, ``>= min_contacts`` vertices within
    ``CONTACT_DISTANCE_M`` of the surface including the thumb and another finger, and the palm
-   facing the object (``a_h`` towards the surface point nearest the palm centre).
+   facing the object (``a_h`` towards the surface point nearest the palm centre); and no
+   object surface sample deeper than ``max_object_in_hand_mm`` inside the closed hand
+   (:func:`object_in_hand`: a thin part can pass between hand vertices unseen by the first
+   test). The hand's shape ``betas`` is drawn per hand (:func:`sample_betas`).
 5. More rounds while short; the ``num`` accepted hands of lowest energy are kept, in energy
    order (ties: sampling order). A shortfall is reported, never raised.
 
