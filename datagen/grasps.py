@@ -79,28 +79,40 @@ def hand_model_id(model) -> str:
     return f"open-hand:{sha256_file(model.source)[:12]}"
 
 
+def hand_grasps_for(rec: ObjectRecord, cfg, n: int, rng, *, region_mask, model):
+    """``n`` hand grasps of object ``rec`` with the hand stage's settings (``cfg``: the
+    ``hands`` config section), from ``rng``, steered to ``region_mask`` ((F,) bool over the
+    render faces; None: anywhere). The hand stage and the blind selection/evaluation hands
+    all synthesise through here."""
+    from cograsp.datagen.hand_grasps import synthesize_hand_grasps
+
+    return synthesize_hand_grasps(
+        model, rec.volume_vertices, rec.volume_faces, n, rng,
+        render_vertices=rec.vertices, render_faces=rec.faces, region_mask=region_mask, prior=cfg.prior,
+        max_penetration_mm=cfg.max_penetration_mm,
+        max_object_in_hand_mm=cfg.max_object_in_hand_mm, min_contacts=cfg.min_contacts,
+        betas_scale=cfg.betas_scale, steps=cfg.steps, batch=cfg.batch, rounds=cfg.rounds)
+
+
 def hands_stage(ctx: UnitContext) -> Product:
     import numpy as np
 
-    from cograsp.datagen.hand_grasps import hand_point_ids, synthesize_hand_grasps
+    from cograsp.datagen.hand_grasps import hand_point_ids
     from cograsp.datagen.hand_model import HandModel
 
     rec = ObjectRecord.from_arrays(*ctx.read("object"))
     cfg = ctx.cfg.hands
     model = HandModel.default()
     region = rec.region_mask if rec.region_mask.any() else None
-    hands = synthesize_hand_grasps(
-        model, rec.volume_vertices, rec.volume_faces, cfg.num, ctx.rng(),
-        render_vertices=rec.vertices, render_faces=rec.faces, region_mask=region, prior=cfg.prior,
-        max_penetration_mm=cfg.max_penetration_mm, min_contacts=cfg.min_contacts,
-        steps=cfg.steps, batch=cfg.batch, rounds=cfg.rounds)
+    hands = hand_grasps_for(rec, cfg, cfg.num, ctx.rng(), region_mask=region, model=model)
     arrays = {
         "pose": hands.pose, "betas": hands.betas, "global_orient": hands.global_orient,
         "transl": hands.transl, "vertices": hands.vertices, "keypoints": hands.keypoints,
         "approach": hands.approach,
         "faces": np.asarray(model.faces.cpu().numpy(), np.int64),
         "point_ids": np.asarray(hand_point_ids(model, cfg.n_points), np.int64),
-        "penetration_mm": hands.penetration_mm, "contact_vertices": hands.contact_vertices,
+        "penetration_mm": hands.penetration_mm, "object_in_hand_mm": hands.object_in_hand_mm,
+        "contact_vertices": hands.contact_vertices,
         "region_vertices": hands.region_vertices, "energy": hands.energy,
     }
     arrays = {k: (v.astype(np.float32) if v.dtype.kind == "f" else v) for k, v in arrays.items()}

@@ -159,20 +159,6 @@ def checkpoint_for(checkpoint: Path | str, object_id: str) -> Path:
 # -- selection stage ---------------------------------------------------------------------------
 
 
-def hand_grasps_for(rec, cfg: Config, n: int, rng: np.random.Generator, *, region_mask, model=None):
-    """``n`` hand grasps of object ``rec`` with the hand stage's settings (``cfg.hands``),
-    from ``rng``, in ``region_mask`` ((F,) bool over the render faces, or None: anywhere)."""
-    from cograsp.datagen.hand_grasps import synthesize_hand_grasps
-    from cograsp.datagen.hand_model import HandModel
-
-    h = cfg.hands
-    return synthesize_hand_grasps(
-        model or HandModel.default(), rec.volume_vertices, rec.volume_faces, n, rng,
-        render_vertices=rec.vertices, render_faces=rec.faces, region_mask=region_mask,
-        prior=h.prior, max_penetration_mm=h.max_penetration_mm, min_contacts=h.min_contacts,
-        steps=h.steps, batch=h.batch, rounds=h.rounds)
-
-
 def selection_hands(ctx: UnitContext) -> tuple[np.ndarray, str]:
     """(K, Ph, 3) hand points the net selects against, and where they came from.
 
@@ -180,6 +166,7 @@ def selection_hands(ctx: UnitContext) -> tuple[np.ndarray, str]:
     synthesised without it (its own seed stream): the region is ground truth for scoring, and
     a deployed CoGrasp predicts hands from the object alone. Other objects, and ``"run"``, use
     the run's hands.h5 (made from the region where there is one: the oracle-region bound)."""
+    from cograsp.datagen.grasps import hand_grasps_for
     from cograsp.datagen.hand_grasps import hand_point_ids
     from cograsp.datagen.hand_model import HandModel
     from cograsp.records import ObjectRecord
@@ -192,7 +179,7 @@ def selection_hands(ctx: UnitContext) -> tuple[np.ndarray, str]:
     if not rec.region_mask.any():
         return stored, "run (no annotated region)"
     model = HandModel.default()
-    blind = hand_grasps_for(rec, ctx.cfg, ctx.cfg.hands.num, ctx.rng("blind-hands"),
+    blind = hand_grasps_for(rec, ctx.cfg.hands, ctx.cfg.hands.num, ctx.rng("blind-hands"),
                             region_mask=None, model=model)
     if blind.n_accepted == 0:
         raise DataError(f"{ctx.unit}: no hand grasp without the annotated region was accepted; "
@@ -263,6 +250,7 @@ def evaluate_run(run: RunFolder, checkpoint: Path, cfg: Config, *, objects: list
     training or checkpoint choice saw): for each, ``n_hands`` fresh hand grasps (a
     seed stream of their own, never the training hands); CoGrasp, robot-centric, random and
     oracle selections scored by S_a, S_d, S_n. Writes ``reports/table1.md`` and ``.json``."""
+    from cograsp.datagen.grasps import hand_grasps_for
     from cograsp.datagen.hand_grasps import hand_point_ids
     from cograsp.datagen.hand_model import HandModel
     from cograsp.records import ObjectRecord
@@ -286,7 +274,7 @@ def evaluate_run(run: RunFolder, checkpoint: Path, cfg: Config, *, objects: list
         region = rec.region_mask if rec.region_mask.any() else None
 
         def synth(n: int, stream: str, region_mask: np.ndarray | None, rec=rec, oid=oid):
-            return hand_grasps_for(rec, cfg, n, rng_for(cfg.run.seed, oid, stream),
+            return hand_grasps_for(rec, cfg.hands, n, rng_for(cfg.run.seed, oid, stream),
                                    region_mask=region_mask, model=hand_model)
 
         # the people of the evaluation hold where the annotation says (ground truth, scoring only)
