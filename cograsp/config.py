@@ -203,6 +203,10 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         # pick checks cost ~0.5 s per grasp and trial on 2 cores: 2 grasps per method and
         # object, 10 trials each, keep the main job within its 10 minutes
         "select": {"top": 2},
+        # with execution noise every pick is a simulation (~0.3 s CPU on a 30-hull builtin,
+        # measured 2026-12-17): 4 random candidates, not 8, keep the three checks at
+        # 8 grasps x 10 trials per object
+        "check": {"candidates": 4},
     },
     # the paper's scale (CoGrasp, ICRA 2023: the YCB objects)
     "paper": {
