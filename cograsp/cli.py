@@ -750,9 +750,10 @@ def pipeline(
 
 
 def _pipeline_training(run: Path, objects: str | None, force: bool, steps: list[str]) -> None:
-    """Train a small net on the run's labels, select grasps with it, write Table 1, check picks
-    and write Table 2 (``steps``: the prefix of POST_STEPS to run) — each step skipped when
-    its output is newer than its inputs."""
+    """Train a small net on the run's labels, select grasps for its test objects with it, write
+    Table 1, check those picks and write Table 2 (``steps``: the prefix of POST_STEPS to run) —
+    each step skipped when its output is newer than its inputs. `cograsp select` and
+    `cograsp check` select and check any other object."""
     import shutil
     import time
 
@@ -786,7 +787,17 @@ def _pipeline_training(run: Path, objects: str | None, force: bool, steps: list[
     if "select" not in steps:
         return
     sel_cfg = build_config(base=cfg, explicit={"select": {"checkpoint": str(ckpt.resolve())}})
-    _run_and_report(run, ["select"], objects, sel_cfg, force)
+    from cograsp.training.stage import test_objects
+
+    try:  # the tables report the test objects: only they are selected and checked here
+        tested = [o for o in test_objects(ckpt) if o in set(folder.units("robot"))]
+    except DataError as exc:
+        console.print(f"[yellow]selection, tables and pick checks skipped:[/] {escape(str(exc))}")
+        return
+    if not tested:
+        console.print("[yellow]selection, tables and pick checks skipped:[/] no test object has robot grasps")
+        return
+    _run_and_report(run, ["select"], ",".join(tested), sel_cfg, force)
     if "evaluate" in steps:
         table = folder.reports / "table1.md"
         if force or not table.is_file() or table.stat().st_mtime < ckpt.stat().st_mtime:
@@ -799,16 +810,7 @@ def _pipeline_training(run: Path, objects: str | None, force: bool, steps: list[
                     out.print(f"wrote {md}")
     if "check" in steps:
         from cograsp.labelers.check_stage import picks_report
-        from cograsp.training.stage import test_objects
 
-        try:  # Table 2 reports the test objects: only they are worth the simulation
-            tested = [o for o in test_objects(ckpt) if o in set(RunFolder(run).units("selection"))]
-        except DataError as exc:
-            console.print(f"[yellow]pick checks and table 2 skipped:[/] {escape(str(exc))}")
-            return
-        if not tested:
-            console.print("[yellow]pick checks and table 2 skipped:[/] no test object has a selection")
-            return
         _run_and_report(run, CHECK_STAGES, ",".join(tested), sel_cfg, force)
         try:
             md, _, _ = picks_report(RunFolder(run), objects=tested)  # a fresh view of the manifest

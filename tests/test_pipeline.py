@@ -28,6 +28,13 @@ def tiny_run(tmp_path_factory):
     run = tmp_path_factory.mktemp("runs") / "tiny"
     res = invoke("--quiet", "pipeline", "--preset", "tiny", "--out", str(run), "--executor", "serial")
     assert res.exit_code == 0, res.output
+    # the pipeline selects and checks its test objects only; the other objects get a selection
+    # as a user's `cograsp select` gives them (what the viewer and check tests look at)
+    test = json.loads((run / "training" / "split.json").read_text())["test_objects"]
+    assert RunFolder(run).units("selection") == RunFolder(run).units("picks") == test
+    res = invoke("--quiet", "select", "--run", str(run), "--executor", "serial")
+    assert res.exit_code == 0, res.output
+    assert RunFolder(run).units("selection") == RunFolder(run).units("object")
     return run
 
 
@@ -454,7 +461,7 @@ def test_check_writes_candidates_and_table2_reports_the_named_objects(tiny_run, 
     under the same trials, with execution noise; `evaluate picks --objects` reports just those
     objects, names them, and refuses one without pick checks."""
     folder = RunFolder(tiny_run)
-    assert folder.units("picks_candidates") == folder.units("picks")
+    assert folder.units("picks_candidates") == folder.units("picks")  # the test objects
     for oid in folder.units("picks_candidates"):
         arrays, attrs = read_file(folder.path(oid, "picks_candidates"), "picks_candidates")
         robot, _ = read_file(folder.path(oid, "robot"), "robot")
@@ -475,7 +482,7 @@ def test_check_writes_candidates_and_table2_reports_the_named_objects(tiny_run, 
     shutil.copytree(tiny_run, run)
     res = invoke("--quiet", "check", "--run", str(run))  # every object with a selection
     assert res.exit_code == 0, res.output
-    assert RunFolder(run).units("picks") == RunFolder(run).units("selection")
+    assert RunFolder(run).units("picks") == RunFolder(run).units("selection") == RunFolder(run).units("object")
     res = invoke("evaluate", "picks", "--run", str(run))  # by default still the test objects
     assert res.exit_code == 0 and f"Objects ({len(test)}): {', '.join(test)}" in (run / "reports" / "table2.md").read_text()
     res = invoke("evaluate", "picks", "--run", str(run), "--objects", "builtin/mug-0,builtin/box-*")
