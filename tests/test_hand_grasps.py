@@ -94,21 +94,11 @@ def run(model, rec, seed=0, **kw) -> HandGrasps:
 
 # --- independent measurements (trimesh, exact closest points) ------------------------------
 def winding_number(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
-    """Generalised winding number (n,) of a closed mesh at points (Van Oosterom & Strackee
-    solid angles): 1 inside, 0 outside; the slow exact reference for containment."""
-    out = np.empty(len(points))
-    for k, p in enumerate(points):
-        a, b, c = (mesh.triangles - p).transpose(1, 0, 2)
-        la, lb, lc = (np.linalg.norm(x, axis=1) for x in (a, b, c))
-        num = np.einsum("ij,ij->i", a, np.cross(b, c))
-        den = (
-            la * lb * lc
-            + np.einsum("ij,ij->i", a, b) * lc
-            + np.einsum("ij,ij->i", b, c) * la
-            + np.einsum("ij,ij->i", c, a) * lb
-        )
-        out[k] = 2 * np.arctan2(num, den).sum() / (4 * np.pi)
-    return out
+    """Generalised winding number (n,) of a closed mesh at points: 1 inside, 0 outside; the
+    library's slow exact reference (:func:`cograsp.datagen.hand_grasps.winding_number`)."""
+    from cograsp.datagen.hand_grasps import winding_number as reference
+
+    return reference(mesh.vertices, mesh.faces, np.asarray(points, np.float64))
 
 
 def exact_depth_mm(rec: ObjectRecord, vertices: np.ndarray) -> np.ndarray:
