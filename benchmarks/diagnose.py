@@ -60,7 +60,9 @@ def diagnose(run: Path, objects: list[str] | None = None) -> dict:
         if res.shape[0] == 0:
             continue
         idx = np.asarray(arrays["candidate_indices"], np.int64)
-        stable = (res.stable & (res.failure == 0)).mean(1)
+        # per candidate, over its simulated trials (Table 2's stability; NaN: never simulated)
+        sims = res.simulated.sum(1)
+        stable = np.where(sims > 0, (res.stable & res.simulated).sum(1) / np.maximum(sims, 1), np.nan)
         free, both = res.region_free.mean(1), res.both.mean(1)
         labels, _ = read_file(folder.path(oid, "labels"), "labels")
         pos = np.zeros(idx.max() + 1)
@@ -72,7 +74,7 @@ def diagnose(run: Path, objects: list[str] | None = None) -> dict:
         hands, _ = read_file(folder.path(oid, "hands"), "hands")
         rec = ObjectRecord.load(folder.path(oid, "object"))
         share = region_contact_share(rec.vertices, rec.faces, rec.region_mask, hands["vertices"])
-        y_free, y_both, y_stable = free >= 0.5, both >= 0.5, stable >= 0.5
+        y_free, y_both, y_stable = free >= 0.5, both >= 0.5, np.nan_to_num(stable) >= 0.5
         for key, s, y in (("label_free", pos[idx], y_free), ("label_both", pos[idx], y_both),
                           ("net_free", sel_arrays["scores"][idx], y_free),
                           ("net_both", sel_arrays["scores"][idx], y_both),
@@ -80,7 +82,7 @@ def diagnose(run: Path, objects: list[str] | None = None) -> dict:
             acc[key].append((np.asarray(s, np.float64), y))
         acc["free"].append(free)
         acc["both"].append(both)
-        rows.append({"object_id": oid, "candidates": int(len(idx)), "stable": float(stable.mean()),
+        rows.append({"object_id": oid, "candidates": int(len(idx)), "stable": float(np.nanmean(stable)) if np.isfinite(stable).any() else float("nan"),
                      "free": float(free.mean()), "both": float(both.mean()),
                      "hands_on_region": share, "selection_hands": str(sel_attrs.get("hands", "?"))})
     pooled = {key: _within([s for s, _ in v], [y for _, y in v]) for key, v in acc.items()
