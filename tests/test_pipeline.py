@@ -28,14 +28,20 @@ def tiny_run(tmp_path_factory):
     run = tmp_path_factory.mktemp("runs") / "tiny"
     res = invoke("--quiet", "pipeline", "--preset", "tiny", "--out", str(run), "--executor", "serial")
     assert res.exit_code == 0, res.output
-    # the pipeline selects and checks its test objects only; the other objects get a selection
-    # as a user's `cograsp select` gives them (what the viewer and check tests look at)
+    # the pipeline selects and checks its test objects only (`cograsp select` does the others)
     test = json.loads((run / "training" / "split.json").read_text())["test_objects"]
     assert RunFolder(run).units("selection") == RunFolder(run).units("picks") == test
-    res = invoke("--quiet", "select", "--run", str(run), "--executor", "serial")
-    assert res.exit_code == 0, res.output
-    assert RunFolder(run).units("selection") == RunFolder(run).units("object")
     return run
+
+
+def _selected_copy(tiny_run, dest):
+    """A copy of the tiny run in which every object has a selection, as a user's
+    `cograsp select --run` after the pipeline gives them."""
+    shutil.copytree(tiny_run, dest)
+    res = invoke("--quiet", "select", "--run", str(dest), "--executor", "serial")
+    assert res.exit_code == 0, res.output
+    assert RunFolder(dest).units("selection") == RunFolder(dest).units("object")
+    return dest
 
 
 def _datasets(path):
@@ -243,10 +249,11 @@ def test_check_gui_watches_one_pick_on_a_virtual_screen(tiny_run):
 
     before = (tiny_run / "manifest.json").read_bytes()
     exe = Path(sys.executable).parent / "cograsp"
+    oid = RunFolder(tiny_run).units("selection")[0]
     res = subprocess.run(["xvfb-run", "-a", str(exe), "check", "--run", str(tiny_run), "--gui",
-                          "--objects", "builtin/mug-0"], capture_output=True, text=True, timeout=300)
+                          "--objects", oid], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stdout + res.stderr
-    assert "builtin/mug-0 grasp 0:" in res.stdout and "stable" in res.stdout
+    assert f"{oid} grasp 0:" in res.stdout and "stable" in res.stdout
     assert (tiny_run / "manifest.json").read_bytes() == before  # watching writes nothing
 
 
@@ -414,14 +421,14 @@ def test_ctrl_c_in_the_pipeline_says_what_was_kept_and_how_to_resume(tmp_path):
 def test_selection_hands_are_blind_to_the_annotated_region(tiny_run, tmp_path):
     """The net selects against hands made without the object's annotated grasp region (ground
     truth for scoring only); select.hands = run is the oracle-region bound."""
-    folder = RunFolder(tiny_run)
+    folder = RunFolder(_selected_copy(tiny_run, tmp_path / "all"))
     regions = {o: ObjectRecord.load(folder.path(o, "object")).region_mask.any() for o in folder.units("selection")}
     assert any(regions.values())
     for oid, has_region in regions.items():
         _, attrs = read_file(folder.path(oid, "selection"), "selection")
         assert attrs["hands"] == ("blind" if has_region else "run (no annotated region)")
     run = tmp_path / "oracle"
-    shutil.copytree(tiny_run, run)
+    shutil.copytree(folder.root, run)
     oid = next(o for o, r in regions.items() if r)
     res = invoke("--quiet", "select", "--run", str(run), "--objects", oid, "--set", "select.hands=run")
     assert res.exit_code == 0, res.output
@@ -478,8 +485,7 @@ def test_check_writes_candidates_and_table2_reports_the_named_objects(tiny_run, 
     # the pipeline checks and reports its test objects only
     test = json.loads((tiny_run / "training" / "split.json").read_text())["test_objects"]
     assert data["object_ids"] == folder.units("picks") == test
-    run = tmp_path / "copy"
-    shutil.copytree(tiny_run, run)
+    run = _selected_copy(tiny_run, tmp_path / "copy")
     res = invoke("--quiet", "check", "--run", str(run))  # every object with a selection
     assert res.exit_code == 0, res.output
     assert RunFolder(run).units("picks") == RunFolder(run).units("selection") == RunFolder(run).units("object")
