@@ -1,7 +1,18 @@
 """Human grasp regions of YCB objects: where a person would naturally hold the object.
 
-Each annotated object has two forms of the same annotation, stored in
-``cograsp.datasets/data/ycb_regions.json``:
+``cograsp.datasets/data/ycb_regions.json`` has one entry per authored object, of one of two
+kinds (:func:`region_kind`):
+
+- ``"region"``: the object has a natural holding part (a handle, a can's side wall, a bowl's
+  rim). The entry is ``{"part": str, "note": str, "description": {...}, "exact": {...}}``;
+- ``"anywhere"``: the object has no particular holding part (fruit, boxes): a person may hold
+  it anywhere. The entry is exactly ``{"anywhere": true, "part": "anywhere", "note": str}``,
+  with no description and no mask; :func:`region_mask` gives it an all-False mask (no face is
+  *the* region, so nothing is kept free for the hand).
+
+An object not in the file is unknown (``region_kind`` None, ``region_mask`` None).
+
+A region object has two forms of the same annotation:
 
 - a **description**: a rule over face centroids written in the object's *intrinsic frame*
   (below), in coordinates normalised to the object's extent, so it applies to the scan in any
@@ -50,18 +61,22 @@ from cograsp.errors import DataError, MeshError
 __all__ = [
     "REGIONS_SCHEMA",
     "annotated_ids",
+    "anywhere_ids",
     "apply_description",
     "face_areas",
     "frame_margins",
     "intrinsic_frame",
     "normalised_coordinates",
     "plot_region",
+    "region_entry_sha256",
     "region_info",
+    "region_kind",
     "region_mask",
     "write_exact_masks",
 ]
 
-REGIONS_SCHEMA = "cograsp-regions/1.0"
+# 1.1: entries may be {"anywhere": true, ...} (no holding part); 1.0 had region entries only.
+REGIONS_SCHEMA = "cograsp-regions/1.1"
 
 # Tolerances, in one place.
 _HASH_DECIMALS = 9  # vertices are rounded to 1e-9 m before hashing
@@ -228,6 +243,47 @@ def apply_description(
     return mask
 
 
+_ANYWHERE_KEYS = {"anywhere", "part", "note"}
+_REGION_KEYS = {"part", "note", "description", "exact"}
+
+
+def _entry_problems(ycb_id: str, entry: Any) -> list[str]:
+    """What is wrong with one entry of the region file (empty when it is well formed)."""
+    if not isinstance(entry, dict):
+        return [f"{ycb_id}: entry is {type(entry).__name__}, expected an object"]
+    keys = set(entry)
+    if "anywhere" in entry:
+        problems = []
+        if entry["anywhere"] is not True:
+            problems.append(f"{ycb_id}: anywhere is {entry['anywhere']!r}, expected true")
+        if keys != _ANYWHERE_KEYS:
+            problems.append(
+                f"{ycb_id}: an anywhere entry has keys {sorted(keys)}, "
+                f"expected exactly {sorted(_ANYWHERE_KEYS)}"
+            )
+        if entry.get("part") != "anywhere":
+            problems.append(
+                f"{ycb_id}: an anywhere entry has part {entry.get('part')!r}, expected 'anywhere'"
+            )
+        return problems
+    missing = {"part", "note", "description"} - keys
+    unknown = keys - _REGION_KEYS
+    problems = []
+    if missing:
+        problems.append(f"{ycb_id}: a region entry lacks {sorted(missing)}")
+    if unknown:
+        problems.append(f"{ycb_id}: a region entry has unknown keys {sorted(unknown)}")
+    return problems
+
+
+def _check_objects(objects: dict[str, Any], where: str) -> dict[str, Any]:
+    """``objects`` when every entry is well formed; else DataError naming every problem."""
+    problems = [p for i, e in sorted(objects.items()) for p in _entry_problems(i, e)]
+    if problems:
+        raise DataError(f"{where}: malformed region entries: " + "; ".join(problems))
+    return objects
+
+
 @lru_cache(maxsize=1)
 def _load_regions() -> dict[str, Any]:
     ref = resources.files("cograsp.datasets").joinpath("data", "ycb_regions.json")
@@ -237,17 +293,42 @@ def _load_regions() -> dict[str, Any]:
         raise DataError(f"{ref}: unreadable region file: {exc}") from None
     if data.get("schema") != REGIONS_SCHEMA:
         raise DataError(f"{ref}: schema {data.get('schema')!r}, expected {REGIONS_SCHEMA!r}")
-    return data["objects"]
+    return _check_objects(data["objects"], str(ref))
 
 
 def annotated_ids() -> list[str]:
-    """Official ids (``"025_mug"``) of the objects with a human grasp region, sorted."""
-    return sorted(_load_regions())
+    """Official ids (``"025_mug"``) of the objects with a human grasp region (a holding part),
+    sorted. Objects annotated as "anywhere" are not among them (:func:`anywhere_ids`)."""
+    return sorted(i for i, e in _load_regions().items() if "anywhere" not in e)
+
+
+def anywhere_ids() -> list[str]:
+    """Official ids of the objects annotated as held anywhere (no particular holding part),
+    sorted."""
+    return sorted(i for i, e in _load_regions().items() if "anywhere" in e)
+
+
+def region_kind(ycb_id: str) -> str | None:
+    """``"region"`` (a holding part), ``"anywhere"`` (no particular part) or ``None`` (the
+    object is not in the region file). ycb_id : ``"025_mug"`` or ``"ycb/025_mug"``."""
+    info = region_info(ycb_id)
+    if info is None:
+        return None
+    return "anywhere" if "anywhere" in info else "region"
 
 
 def region_info(ycb_id: str) -> dict[str, Any] | None:
-    """The stored annotation of one object (part name, note, description, exact mask)."""
+    """The stored entry of one object: part name, note, and for a region object its
+    description and exact mask; ``None`` when the object is not in the file."""
     return _load_regions().get(ycb_id.removeprefix("ycb/"))
+
+
+def region_entry_sha256(ycb_id: str) -> str:
+    """sha256 of the object's entry in the region file (canonical JSON, with the schema), or
+    of ``null`` when it has none: it changes whenever the object's annotation does, so a
+    catalogue can tell that an imported record carries an outdated region."""
+    blob = json.dumps([REGIONS_SCHEMA, region_info(ycb_id)], sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()
 
 
 def _decode_mask(exact: dict[str, Any]) -> np.ndarray:
@@ -264,14 +345,16 @@ def region_mask(ycb_id: str, vertices: np.ndarray, faces: np.ndarray) -> np.ndar
 
     ycb_id : ``"025_mug"`` or ``"ycb/025_mug"``.
     vertices : (V, 3) float, metres, any frame; faces : (F, 3) int.
-    Returns (F,) bool: the stored exact mask when the mesh hash equals the annotated scan's,
-    else the description evaluated in the intrinsic frame; ``None`` when the object has no
-    annotation.
+    Returns (F,) bool: for a region object, the stored exact mask when the mesh hash equals
+    the annotated scan's, else the description evaluated in the intrinsic frame; for an
+    "anywhere" object, all False; ``None`` when the object is not in the region file.
     """
     info = region_info(ycb_id)
     if info is None:
         return None
     v, f = _check_mesh(vertices, faces)
+    if "anywhere" in info:
+        return np.zeros(len(f), dtype=bool)
     exact = info.get("exact")
     if (
         exact is not None
@@ -379,11 +462,15 @@ def write_exact_masks(root: Path, json_path: Path) -> dict[str, int]:
 
     Loads ``<root>/<id>/google_16k`` scans, evaluates each description, cleans the mask
     (:func:`_clean_mask`) and rewrites ``json_path`` with the new hashes and masks. Returns
-    the number of faces changed by the clean-up per object. An authoring tool for maintainers.
+    the number of faces changed by the clean-up per region object ("anywhere" entries have no
+    mask and are left as they are). An authoring tool for maintainers.
     """
     data = json.loads(Path(json_path).read_text(encoding="utf-8"))
+    _check_objects(data["objects"], str(json_path))
     changed = {}
     for ycb_id, entry in sorted(data["objects"].items()):
+        if "anywhere" in entry:
+            continue
         v, f = _load_scan(root, ycb_id)
         raw = apply_description(entry["description"], normalised_coordinates(v, f), where=ycb_id)
         mask = _clean_mask(v, f, raw)
@@ -418,7 +505,9 @@ def _main(argv: list[str] | None = None) -> None:
         help="write <id>.png for every annotated object",
     )
     parser.add_argument(
-        "--fractions", metavar="YCB_ROOT", help="print region face/area fractions and frame margins"
+        "--fractions",
+        metavar="YCB_ROOT",
+        help="print the table of every entry: region fractions, frame margins",
     )
     parser.add_argument(
         "--write-exact",
@@ -440,17 +529,23 @@ def _main(argv: list[str] | None = None) -> None:
     if args.fractions:
         root = Path(args.fractions)
         print(
-            "| object | part | faces in region | area fraction | gap01 | gap12 | sign_x | sign_y |"
+            "| object | kind | part | faces in region | area fraction "
+            "| gap01 | gap12 | sign_x | sign_y |"
         )
-        print("|---|---|---:|---:|---:|---:|---:|---:|")
-        for ycb_id in annotated_ids():
+        print("|---|---|---|---:|---:|---:|---:|---:|---:|")
+        for ycb_id in sorted(annotated_ids() + anywhere_ids()):
             v, f = _load_scan(root, ycb_id)
-            mask = region_mask(ycb_id, v, f)
-            area = face_areas(v, f)
             m = frame_margins(v, f)
+            if region_kind(ycb_id) == "anywhere":
+                faces_text, fraction_text = "—", "—"  # no mask: held anywhere
+            else:
+                mask = region_mask(ycb_id, v, f)
+                area = face_areas(v, f)
+                faces_text = f"{mask.sum()} / {len(f)}"
+                fraction_text = f"{(area * mask).sum() / area.sum():.3f}"
             print(
-                f"| {ycb_id} | {region_info(ycb_id)['part']} | {mask.sum()} / {len(f)} "
-                f"| {(area * mask).sum() / area.sum():.3f} | {m['gap01']:.3f} | {m['gap12']:.3f} "
+                f"| {ycb_id} | {region_kind(ycb_id)} | {region_info(ycb_id)['part']} "
+                f"| {faces_text} | {fraction_text} | {m['gap01']:.3f} | {m['gap12']:.3f} "
                 f"| {m['sign_x']:.3f} | {m['sign_y']:.3f} |"
             )
 

@@ -99,9 +99,9 @@ def test_mesh_hash_is_exact_about_what_it_hashes():
     assert regions._mesh_hash(zero + 1e-12, [[0, 1, 2]]) == regions._mesh_hash(zero, [[0, 1, 2]])
 
 
-def test_unannotated_object_has_no_region_and_bad_input_is_rejected():
+def test_object_not_in_the_file_has_no_region_and_bad_input_is_rejected():
     mesh = trimesh.creation.icosphere(1)
-    assert regions.region_mask("013_apple", mesh.vertices, mesh.faces) is None
+    assert regions.region_mask("077_rubiks_cube", mesh.vertices, mesh.faces) is None
     with pytest.raises(MeshError, match=r"\(V, 3\)"):
         regions.region_mask("025_mug", np.zeros((4, 2)), mesh.faces)
     with pytest.raises(MeshError, match="index vertices"):
