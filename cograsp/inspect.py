@@ -150,8 +150,12 @@ def _volume_text(vertices: np.ndarray, faces: np.ndarray) -> str:
     return f"ok {m.volume * 1e6:.0f} cm3" if m.is_volume else "INVALID"
 
 
-def _region_text(vertices: np.ndarray, faces: np.ndarray, mask: np.ndarray) -> str:
-    """The human grasp region's share of the surface area."""
+def _region_text(vertices: np.ndarray, faces: np.ndarray, mask: np.ndarray,
+                 source: str = "none") -> str:
+    """The human grasp region's share of the surface area; "anywhere" for an object annotated
+    as having no particular holding part (``region_source`` "anywhere", an empty mask)."""
+    if source == "anywhere":
+        return "anywhere"
     if not mask.any():
         return "none"
     tri = vertices[faces]
@@ -188,8 +192,18 @@ def object_rows(cfg: Config, catalog: Any, run: RunFolder | None) -> list[dict[s
                      "faces": len(rec.faces), "size": "x".join(f"{e * 100:.1f}" for e in rec.extents),
                      "volume": _volume_text(rec.volume_vertices, rec.volume_faces),
                      "parts": ",".join(rec.part_names),
-                     "region": _region_text(rec.vertices, rec.faces, rec.region_mask)})
+                     "region": _region_text(rec.vertices, rec.faces, rec.region_mask,
+                                            rec.region_source)})
     return rows
+
+
+def _describe_region(rec: ObjectRecord) -> str:
+    if rec.region_source == "anywhere":
+        return "anywhere (annotated: no particular holding part; no faces kept free)"
+    if not rec.region_mask.any():
+        return "none (anywhere plausible)"
+    return (f"{int(rec.region_mask.sum())} faces, "
+            f"{_region_text(rec.vertices, rec.faces, rec.region_mask)} ({rec.region_source})")
 
 
 def describe_object(rec: ObjectRecord) -> dict[str, Any]:
@@ -201,9 +215,7 @@ def describe_object(rec: ObjectRecord) -> dict[str, Any]:
         "volume": f"{len(rec.volume_faces)} faces, watertight volume " + _volume_text(rec.volume_vertices, rec.volume_faces),
         "repair": json.dumps(rec.repair_report, default=float),
         "parts": ", ".join(f"{n} ({c} faces)" for n, c in zip(rec.part_names, counts, strict=True)),
-        "human grasp region": (f"{int(rec.region_mask.sum())} faces, "
-                               f"{_region_text(rec.vertices, rec.faces, rec.region_mask)} ({rec.region_source})"
-                               if rec.region_mask.any() else "none (anywhere plausible)"),
+        "human grasp region": _describe_region(rec),
         "mass": f"{rec.mass_kg:.3f} kg",
         "collision": f"{len(rec.collision_hulls)} convex parts ({rec.collision_source})",
         "resting pose (world_from_object)": np.array2string(rec.world_from_object, precision=3),

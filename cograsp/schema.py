@@ -76,7 +76,7 @@ OBJECT = FileKind(
         "category": "tools | sharp objects | household | miscellaneous",
         "name": "human-readable name",
         "part_names": "JSON list, index = part label",
-        "region_source": "parts | annotation | none",
+        "region_source": "parts | annotation | anywhere | none",
         "mass_kg": "mass in kg (published for YCB, density x volume otherwise)",
         "mesh_hash": "sha256 of the source mesh arrays (datasets/mesh.py mesh_hash)",
         "repair_report": "JSON: what the volume repair did",

@@ -78,11 +78,17 @@ class Catalog:
         index[object_id] = entry
         atomic_write_text(self.index_path, json.dumps(index, indent=1, sort_keys=True) + "\n")
 
-    def is_current(self, object_id: str, source_sha: str, config_hash: str) -> bool:
+    def is_current(self, object_id: str, source_sha: str, config_hash: str,
+                   region_sha: str | None = None) -> bool:
+        """Whether the imported record was made from the same scan (``source_sha``), config
+        (``config_hash``) and, when given, human grasp region annotation (``region_sha``,
+        :func:`cograsp.datasets.regions.region_entry_sha256`; an entry imported before the
+        index recorded it is not current), and its file is intact."""
         entry = self.index().get(object_id)
         path = self.path(object_id)
         return bool(entry and path.is_file() and entry.get("source_sha256") == source_sha
                     and entry.get("config_hash") == config_hash
+                    and (region_sha is None or entry.get("region_sha256") == region_sha)
                     and entry.get("sha256") == sha256_file(path))
 
     def category(self, object_id: str) -> str | None:
@@ -151,7 +157,7 @@ def build_ycb(source: Any, cfg: Config, cache_dir: Path | None = None) -> Object
     """Load, repair and preprocess one YCB scan (a :class:`cograsp.datasets.ycb.YcbSource`)."""
     from cograsp.datasets.mesh import load_mesh
     from cograsp.datasets.preprocess import preprocess
-    from cograsp.datasets.regions import region_mask
+    from cograsp.datasets.regions import region_kind, region_mask
 
     mesh = load_mesh(source.textured, units=cfg.objects.units)
     info = source.info
@@ -159,14 +165,17 @@ def build_ycb(source: Any, cfg: Config, cache_dir: Path | None = None) -> Object
     prepared = preprocess(mesh, mass_kg=mass, shipped_collision=source.collision,
                           cache_dir=cache_dir, decompose=cfg.objects.decompose, **_budget(cfg))
     ycb_id = source.object_id.split("/", 1)[1]
-    mask = region_mask(ycb_id, np.asarray(mesh.vertices), np.asarray(mesh.faces))
     n_faces = len(prepared.faces)
-    if mask is None:
-        region, region_source = np.zeros(n_faces, bool), "none"
-        face_parts, part_names = np.zeros(n_faces, np.int16), ("body",)
+    kind = region_kind(ycb_id)
+    if kind == "region":
+        region = region_mask(ycb_id, np.asarray(mesh.vertices), np.asarray(mesh.faces))
+        region_source = "annotation"
+        face_parts, part_names = region.astype(np.int16), ("body", "grasp_region")
     else:
-        region, region_source = mask, "annotation"
-        face_parts, part_names = mask.astype(np.int16), ("body", "grasp_region")
+        # "anywhere" (annotated: no particular holding part) and "none" (not annotated) both
+        # have no region faces; region_source keeps the two apart
+        region, region_source = np.zeros(n_faces, bool), "anywhere" if kind == "anywhere" else "none"
+        face_parts, part_names = np.zeros(n_faces, np.int16), ("body",)
     name = info.name if info is not None else ycb_id.split("_", 1)[-1]
     category = info.category if info is not None else "miscellaneous"
     return _record_from_prepared(source.object_id, "ycb", name, category, prepared, face_parts,
@@ -183,6 +192,7 @@ class _ImportTask:
     cfg: Config
     source_sha: str
     config_hash: str
+    region_sha: str
 
 
 def _import_one(task: _ImportTask) -> dict[str, Any]:
@@ -192,7 +202,7 @@ def _import_one(task: _ImportTask) -> dict[str, Any]:
                      config_json=task.cfg.section_json("objects"), seed=task.cfg.run.seed,
                      object_id=rec.object_id, attrs=rec.to_attrs())
     return {"sha256": sha, "source_sha256": task.source_sha, "config_hash": task.config_hash,
-            "source": str(task.source.textured), "category": rec.category,
+            "region_sha256": task.region_sha, "source": str(task.source.textured), "category": rec.category,
             "repair": rec.repair_report.get("method"), "collision": rec.collision_source}
 
 
@@ -202,7 +212,9 @@ def import_ycb(catalog: Catalog, folder: Path, cfg: Config, *, ids: Iterable[str
                on_start: Callable[[int, int], None] | None = None) -> dict[str, str]:
     """Import the YCB objects of ``folder`` (official layout) into ``catalog``; returns the
     failures {object_id: message}. Objects already imported from the same file with the same
-    config are skipped unless ``force``."""
+    config and the same human grasp region annotation are skipped unless ``force`` (an
+    annotation added or changed since the import re-imports that object)."""
+    from cograsp.datasets.regions import region_entry_sha256
     from cograsp.datasets.ycb import scan_folder
     from cograsp.executors import SerialExecutor
 
@@ -211,10 +223,11 @@ def import_ycb(catalog: Catalog, folder: Path, cfg: Config, *, ids: Iterable[str
     tasks, skipped = [], 0
     for src in sources:
         src_sha = sha256_file(src.textured)
-        if not force and catalog.is_current(src.object_id, src_sha, chash):
+        region_sha = region_entry_sha256(src.object_id)
+        if not force and catalog.is_current(src.object_id, src_sha, chash, region_sha):
             skipped += 1
             continue
-        tasks.append(_ImportTask(str(catalog.root), src, cfg, src_sha, chash))
+        tasks.append(_ImportTask(str(catalog.root), src, cfg, src_sha, chash, region_sha))
     if on_start:
         on_start(len(tasks), skipped)
     failures = {}

@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 
 from cograsp.cli import app
 from cograsp.config import build_config
+from cograsp.datasets import regions
 from cograsp.datasets.catalog import Catalog, import_ycb, resolve
 from cograsp.errors import SelectorError
 from cograsp.records import ObjectRecord
@@ -52,6 +53,14 @@ def test_all_24_mirror_objects_import(ycb_root, tmp_path):
         # resting on the table: lowest point at z = 0
         z = (rec.vertices @ rec.world_from_object[:3, :3].T)[:, 2] + rec.world_from_object[2, 3]
         assert abs(z.min()) < 1e-3, oid
+        # every mirror object has ground truth: a holding part, or "anywhere"
+        kind = regions.region_kind(oid)
+        assert rec.region_source == {"region": "annotation", "anywhere": "anywhere"}[kind], oid
+        if kind == "anywhere":
+            assert not rec.region_mask.any() and rec.part_names == ("body",), oid
+        else:
+            assert rec.region_mask.any() and rec.part_names == ("body", "grasp_region"), oid
+            assert (rec.face_parts == rec.region_mask).all(), oid
     mug = ObjectRecord.from_arrays(*cat.load("ycb/025_mug"))
     assert mug.region_source == "annotation" and 0.01 < mug.region_mask.mean() < 0.2
     # a second import is a no-op
@@ -78,6 +87,33 @@ def test_region_survives_rigid_transform_and_reimport(ycb_root, ycb_catalog, tmp
     assert inter / union > 0.98
     # the canonical frame absorbed the translation: same centre of mass
     assert np.linalg.norm(moved.vertices.mean(0) - original.vertices.mean(0) * 0) < 0.1
+
+
+def test_reimport_picks_up_a_changed_region_annotation(ycb_root, tmp_path, monkeypatch):
+    """A catalogue imported before an object's annotation existed (or changed) carries the old
+    region; the next import notices and re-imports that object, without --force."""
+    cat, cfg = Catalog(tmp_path / "cat"), build_config(preset="tiny")
+    folder = tmp_path / "ycb"
+    _copy_object(ycb_root, "018_plum", folder)
+    objects = dict(regions._load_regions())
+    authored = objects.pop("018_plum")
+    monkeypatch.setattr(regions, "_load_regions", lambda: objects)  # before it was authored
+    assert import_ycb(cat, folder, cfg) == {}
+    assert ObjectRecord.from_arrays(*cat.load("ycb/018_plum")).region_source == "none"
+    objects["018_plum"] = authored  # the annotation lands
+    counts = []
+    assert import_ycb(cat, folder, cfg, on_start=lambda n, skipped: counts.append((n, skipped))) == {}
+    assert counts == [(1, 0)]
+    assert ObjectRecord.from_arrays(*cat.load("ycb/018_plum")).region_source == "anywhere"
+    assert import_ycb(cat, folder, cfg, on_start=lambda n, skipped: counts.append((n, skipped))) == {}
+    assert counts[-1] == (0, 1)  # up to date now
+    # an index entry written before the index recorded the region hash is not current
+    entry = cat.index()["ycb/018_plum"]
+    args = ("ycb/018_plum", entry["source_sha256"], entry["config_hash"], entry["region_sha256"])
+    assert cat.is_current(*args)
+    del entry["region_sha256"]
+    cat.record_entry("ycb/018_plum", entry)
+    assert not cat.is_current(*args)
 
 
 def test_bad_meshes_are_named_and_the_rest_imports(ycb_root, tmp_path):
@@ -156,6 +192,8 @@ def test_objects_list_and_show(ycb_catalog):
     res = invoke("objects", "show", "ycb/025_mug", "--catalog", str(ycb_catalog.root))
     assert res.exit_code == 0
     assert "human grasp region" in res.output and "annotation" in res.output and "watertight volume ok" in res.output
+    res = invoke("objects", "show", "ycb/003_cracker_box", "--catalog", str(ycb_catalog.root))
+    assert res.exit_code == 0 and "anywhere (annotated: no particular holding part" in res.output
     res = invoke("objects", "show", "builtin/knife-2")
     assert res.exit_code == 0 and "blade" in res.output and "handle" in res.output
     res = invoke("objects", "show", "ycb/025_mug", "--catalog", "/nonexistent/cat")
