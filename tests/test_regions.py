@@ -1,4 +1,5 @@
-"""Human grasp regions: frame equivariance, exact-mask lookup, stability, sensible parts."""
+"""Human grasp regions: frame equivariance, exact-mask lookup, stability, sensible parts, and
+the "anywhere" entries of objects without a holding part."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from cograsp.datasets import regions
-from cograsp.errors import MeshError
+from cograsp.errors import DataError, MeshError
 
 YCB = Path(__file__).resolve().parents[2] / "shared" / "ycb"
 REQUIRED = {
@@ -26,6 +27,28 @@ REQUIRED = {
     "051_large_clamp",
     "035_power_drill",
 }
+# authored for issue #16 (ground truth for evaluation): every mirror object has an entry
+NEW_REGIONS = {
+    "002_master_chef_can",
+    "005_tomato_soup_can",
+    "010_potted_meat_can",
+    "011_banana",
+    "021_bleach_cleanser",
+    "024_bowl",
+}
+ANYWHERE = {
+    "003_cracker_box",
+    "008_pudding_box",
+    "009_gelatin_box",
+    "012_strawberry",
+    "013_apple",
+    "016_pear",
+    "017_orange",
+    "018_plum",
+}
+MIRROR = REQUIRED | NEW_REGIONS | ANYWHERE  # the 24 objects of ../shared/ycb
+# descriptions that must not depend on an axis sign (small sign margins, or symmetric parts)
+SIGN_FREE = NEW_REGIONS - {"021_bleach_cleanser"}
 
 needs_ycb = pytest.mark.skipif(not YCB.is_dir(), reason=f"YCB mirror not found at {YCB}")
 
@@ -54,6 +77,66 @@ def area_iou(area: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
 def test_annotated_ids_cover_the_handle_objects():
     assert REQUIRED <= set(regions.annotated_ids())
     assert regions.annotated_ids() == sorted(regions.annotated_ids())
+
+
+def test_every_mirror_object_is_a_region_or_anywhere():
+    assert len(MIRROR) == 24
+    assert set(regions.annotated_ids()) == REQUIRED | NEW_REGIONS
+    assert regions.anywhere_ids() == sorted(ANYWHERE)
+    for ycb_id in MIRROR:
+        kind = "anywhere" if ycb_id in ANYWHERE else "region"
+        assert regions.region_kind(ycb_id) == kind
+        assert regions.region_kind("ycb/" + ycb_id) == kind
+        assert regions.region_info(ycb_id)["note"]
+    assert regions.region_kind("077_rubiks_cube") is None
+    assert regions.region_info("077_rubiks_cube") is None
+
+
+@pytest.mark.skipif(not YCB.is_dir(), reason=f"YCB mirror not found at {YCB}")
+def test_the_mirror_has_exactly_the_authored_objects():
+    assert {p.name for p in YCB.iterdir() if (p / "google_16k").is_dir()} == MIRROR
+
+
+def test_anywhere_objects_have_an_empty_mask_and_no_description():
+    mesh = trimesh.creation.icosphere(2)
+    for ycb_id in ANYWHERE:
+        info = regions.region_info(ycb_id)
+        assert info["anywhere"] is True and info["part"] == "anywhere"
+        assert "description" not in info and "exact" not in info
+        mask = regions.region_mask(ycb_id, mesh.vertices, mesh.faces)
+        assert mask.dtype == bool and mask.shape == (len(mesh.faces),) and not mask.any()
+    # the mesh is still checked
+    with pytest.raises(MeshError, match=r"\(V, 3\)"):
+        regions.region_mask("013_apple", np.zeros((4, 2)), mesh.faces)
+
+
+def test_malformed_entries_are_all_reported():
+    good = {"anywhere": True, "part": "anywhere", "note": "n"}
+    bad = {
+        "1_a": {"anywhere": False, "part": "anywhere", "note": "n"},
+        "2_b": {"anywhere": True, "part": "anywhere", "note": "n", "description": {}},
+        "3_c": {"part": "handle", "note": "n"},
+        "4_d": {"part": "handle", "note": "n", "description": {}, "colour": "red"},
+        "5_e": good,
+    }
+    with pytest.raises(DataError) as err:
+        regions._check_objects(bad, "x.json")
+    msg = str(err.value)
+    assert "1_a: anywhere is False" in msg and "2_b: an anywhere entry has keys" in msg
+    assert "3_c: a region entry lacks ['description']" in msg and "4_d" in msg and "colour" in msg
+    assert "5_e" not in msg
+    assert regions._check_objects({"5_e": good}, "x.json") == {"5_e": good}
+
+
+def test_region_entry_hash_follows_the_entry(monkeypatch):
+    h = {i: regions.region_entry_sha256(i) for i in ("025_mug", "013_apple", "077_rubiks_cube")}
+    assert len(set(h.values())) == 3
+    assert regions.region_entry_sha256("ycb/013_apple") == h["013_apple"]
+    objects = dict(regions._load_regions())
+    objects["013_apple"] = {**objects["013_apple"], "note": "changed"}
+    monkeypatch.setattr(regions, "_load_regions", lambda: objects)
+    assert regions.region_entry_sha256("013_apple") != h["013_apple"]
+    assert regions.region_entry_sha256("025_mug") == h["025_mug"]
 
 
 def test_intrinsic_frame_is_rigid_and_equivariant_on_a_synthetic_mesh():
@@ -109,7 +192,7 @@ def test_object_not_in_the_file_has_no_region_and_bad_input_is_rejected():
 
 
 @needs_ycb
-@pytest.mark.parametrize("ycb_id", sorted(REQUIRED))
+@pytest.mark.parametrize("ycb_id", sorted(REQUIRED | NEW_REGIONS))
 def test_region_is_stable_under_rigid_transforms(ycb_id):
     v, f = scan(ycb_id)
     exact = regions.region_mask(ycb_id, v, f)
@@ -134,7 +217,7 @@ def test_region_is_stable_under_rigid_transforms(ycb_id):
 
 
 @needs_ycb
-@pytest.mark.parametrize("ycb_id", sorted(REQUIRED))
+@pytest.mark.parametrize("ycb_id", sorted(REQUIRED | {"021_bleach_cleanser"}))
 def test_frame_is_far_from_sign_ambiguity(ycb_id):
     margins = regions.frame_margins(*scan(ycb_id))
     # Float noise under rigid transforms is ~1e-15; these margins are orders above it.
@@ -180,6 +263,89 @@ def test_regions_are_the_expected_parts():
         sub = mesh.submesh([np.flatnonzero(m[i])], append=True)
         pieces = [p for p in sub.split(only_watertight=False) if len(p.faces) > 100]
         assert len(pieces) == 2, (i, len(pieces))
+
+
+def _intrinsic_geometry(ycb_id: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(face centroids (F, 3) metres, unit face normals (F, 3), areas (F,) m²), intrinsic frame."""
+    v, f = scan(ycb_id)
+    mesh_from_intrinsic = regions.intrinsic_frame(v, f)
+    tri = (v[f] - mesh_from_intrinsic[:3, 3]) @ mesh_from_intrinsic[:3, :3]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(n, axis=1)
+    return tri.mean(axis=1), n / np.maximum(length, 1e-30)[:, None], 0.5 * length
+
+
+def _area_percentile(values: np.ndarray, area: np.ndarray, q: float) -> float:
+    order = np.argsort(values)
+    cum = np.cumsum(area[order]) / area.sum()
+    return float(values[order][np.searchsorted(cum, q / 100)])
+
+
+@needs_ycb
+def test_new_regions_are_the_expected_parts():
+    t = {i: regions.normalised_coordinates(*scan(i)) for i in NEW_REGIONS}
+    m = {i: regions.region_mask(i, *scan(i)) for i in NEW_REGIONS}
+    geo = {i: _intrinsic_geometry(i) for i in NEW_REGIONS}
+    for i in NEW_REGIONS:
+        area = geo[i][2]
+        assert 0.2 < area[m[i]].sum() / area.sum() < 0.85, i
+    # Cans: the side wall. Its normals are nearly perpendicular to the can's axis (intrinsic x
+    # for the round cans; y for the potted meat tin, whose x and z span its rounded-rectangle
+    # cross-section), no lid face (normal within 25° of the axis) is in it, and the whole
+    # middle of the wall is.
+    for i, axis in (
+        ("002_master_chef_can", 0),
+        ("005_tomato_soup_can", 0),
+        ("010_potted_meat_can", 1),
+    ):
+        _, n, area = geo[i]
+        along = np.abs(n[:, axis])
+        assert _area_percentile(along[m[i]], area[m[i]], 95) < 0.2, i
+        lid = along > 0.9
+        assert area[lid].sum() > 0.1 * area.sum() and not (lid & m[i]).any(), i
+        middle = (t[i][:, axis] > 0.3) & (t[i][:, axis] < 0.7)
+        assert m[i][middle].all(), i
+    # Banana: the body, without the tips: nothing within 2 cm of either end, all of the middle.
+    c, _, _ = geo["011_banana"]
+    mb = m["011_banana"]
+    x_lo, x_hi = c[:, 0].min(), c[:, 0].max()
+    assert not mb[(c[:, 0] < x_lo + 0.02) | (c[:, 0] > x_hi - 0.02)].any()
+    assert mb[(t["011_banana"][:, 0] > 0.25) & (t["011_banana"][:, 0] < 0.75)].all()
+    # Bleach bottle: the body. The cap and neck (the narrow end, about 3 cm wide against the
+    # body's 9.5 cm) and the flat base are excluded.
+    bl = "021_bleach_cleanser"
+    c, n, _ = geo[bl]
+    cap, neck = t[bl][:, 0] > 0.92, t[bl][:, 0] > 0.86
+    assert _extent(c, m[bl], 1) > 2.5 * _extent(c, cap, 1)
+    assert not (m[bl] & neck).any()
+    base = (t[bl][:, 0] < 0.03) & (np.abs(n[:, 0]) > 0.9)
+    assert base.sum() > 100 and not (m[bl] & base).any()
+    # Bowl: the rim. Every region face is far from the axis (intrinsic z), the lip (outermost
+    # faces) is in it and the bottom is not.
+    c, _, area_bowl = geo["024_bowl"]
+    area_bowl = area_bowl[m["024_bowl"]]
+    mw = m["024_bowl"]
+    centre = (c.max(axis=0) + c.min(axis=0)) / 2
+    r = np.hypot(c[:, 0] - centre[0], c[:, 1] - centre[1])
+    r_max = r.max()
+    # (the exact mask's hole filling adds a few faces of the jagged edge down to 0.78)
+    assert r[mw].min() > 0.75 * r_max and _area_percentile(r[mw], area_bowl, 1) > 0.85 * r_max
+    assert mw[r > 0.97 * r_max].all() and not mw[r < 0.5 * r_max].any()
+
+
+@needs_ycb
+@pytest.mark.parametrize("ycb_id", sorted(SIGN_FREE))
+def test_new_descriptions_do_not_depend_on_axis_signs(ycb_id):
+    # Their frames' sign margins are small (cans, bowl) or the part is symmetric (banana):
+    # flipping any intrinsic axis (t -> 1 - t on it) selects the same faces.
+    t = regions.normalised_coordinates(*scan(ycb_id))
+    description = regions.region_info(ycb_id)["description"]
+    mask = regions.apply_description(description, t)
+    area = regions.face_areas(*scan(ycb_id))
+    for axis in range(3):
+        flipped = t.copy()
+        flipped[:, axis] = 1.0 - flipped[:, axis]
+        assert area_iou(area, mask, regions.apply_description(description, flipped)) > 0.995
 
 
 def test_plot_region_writes_a_png(tmp_path):
