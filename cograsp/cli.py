@@ -287,6 +287,9 @@ def hand_grasps(
     workers: WorkersOpt = None, fail_fast: FailFastOpt = False, seed: SeedOpt = None,
     num: Annotated[int | None, typer.Option("--num", help="hand grasps delivered per object (n)")] = None,
     prior: Annotated[str | None, typer.Option("--prior", help="on | off: steer hands to the human grasp region")] = None,
+    region: Annotated[str | None, typer.Option(
+        "--region", help="auto | annotated | predicted | none: the region hands are steered to (auto: the "
+                         "object's annotation, else the predicted region of objects nobody annotated)")] = None,
     mano_model: Annotated[Path | None, typer.Option(
         "--mano-model", help="your MANO_RIGHT.pkl (MANO licence, https://mano.is.tue.mpg.de); "
                              "default: $COGRASP_MANO_MODEL, else the open hand asset")] = None,
@@ -301,9 +304,109 @@ def hand_grasps(
         os.environ["COGRASP_MANO_MODEL"] = str(mano_model.resolve())
     if prior is not None and prior not in ("on", "off"):
         raise CograspError(f"--prior must be on or off, not {prior!r}")
-    explicit = {"hands": {"num": num, "prior": None if prior is None else prior == "on"}}
+    explicit = {"hands": {"num": num, "prior": None if prior is None else prior == "on", "region": region}}
     _stage_command(["hand-grasps"], run, objects, preset, config, set_, force, executor, workers,
                    fail_fast, seed, explicit)
+
+
+regions_app = typer.Typer(help="Where people hold an object: the human-grasp region predictor "
+                                "(predict per object, train, evaluate against annotations).",
+                           no_args_is_help=True)
+app.add_typer(regions_app, name="regions")
+
+
+@regions_app.command("predict")
+@handle_errors
+def regions_predict(
+    run: RunOpt, objects: ObjectsOpt = None, preset: PresetOpt = None, config: ConfigOpt = None,
+    set_: SetOpt = None, force: ForceOpt = False, executor: ExecutorOpt = None,
+    workers: WorkersOpt = None, fail_fast: FailFastOpt = False, seed: SeedOpt = None,
+    model: Annotated[str | None, typer.Option("--model", help="predictor checkpoint (default: the shipped one)")] = None,
+    catalog: CatalogOpt = None,
+) -> None:
+    """Predict each object's human grasp region from its completed cloud alone
+    (objects/<id>/region.h5); the hand stage uses it for objects nobody annotated."""
+    _use_catalog(catalog)
+    _stage_command(["human-region"], run, objects, preset, config, set_, force, executor, workers,
+                   fail_fast, seed, {"region": {"model": model}})
+
+
+@regions_app.command("train")
+@handle_errors
+def regions_train(
+    out_path: Annotated[Path, typer.Option("--out", help="checkpoint to write (a .json with the recipe and "
+                                                         "metrics is written beside it)")] = Path("region_net.pt"),
+    per_family: Annotated[int, typer.Option("--per-family", help="procedural training instances per family")] = 150,
+    val_per_family: Annotated[int, typer.Option("--val-per-family", help="validation instances per family")] = 6,
+    epochs: Annotated[int, typer.Option("--epochs", help="passes over the training clouds")] = 16,
+    ycb: Annotated[Path | None, typer.Option("--ycb", help="YCB folder: also train on its annotated scans "
+                                                           "named by --ycb-objects")] = None,
+    ycb_objects: Annotated[str | None, typer.Option("--ycb-objects", help="comma-separated YCB ids to train on "
+                                                                           "(never score on these)")] = None,
+    seed: SeedOpt = None,
+) -> None:
+    """Train the human-grasp region predictor on procedural instances (seeds from 1000: the
+    embedded default set is seed 0) and optionally annotated YCB scans. The shipped predictor
+    is `cograsp regions train --out training/data/region_net.pt` with the defaults."""
+    import numpy as np
+
+    from cograsp.training.affordance import (
+        TRAIN_SEED_START,
+        VAL_SEED_START,
+        RegionTrainSettings,
+        mesh_sample,
+        procedural_samples,
+        train_region_net,
+    )
+
+    rng = np.random.default_rng(seed or 0)
+    with _progress() as bar:
+        task = bar.add_task("sampling training clouds", total=None)
+        train = procedural_samples(range(TRAIN_SEED_START, TRAIN_SEED_START + per_family), 2048, rng,
+                                   progress=lambda i, n: bar.update(task, completed=i, total=n))
+        val = procedural_samples(range(VAL_SEED_START, VAL_SEED_START + val_per_family), 2048, rng)
+    if ycb_objects:
+        from cograsp.datasets.regions import _load_scan, region_mask
+
+        if ycb is None:
+            raise CograspError("--ycb-objects needs --ycb DIR")
+        for oid in [o.strip().removeprefix("ycb/") for o in ycb_objects.split(",") if o.strip()]:
+            v, f = _load_scan(ycb, oid)
+            mask = region_mask(oid, v, f)
+            if mask is None or not mask.any():
+                raise CograspError(f"ycb/{oid}: no annotated holding region to train on")
+            train.append(mesh_sample(f"ycb/{oid}", v, f, mask, 2048, rng))
+    with _progress() as bar:
+        task = bar.add_task("training the region predictor", total=epochs)
+
+        def report(row: dict) -> None:
+            bar.update(task, completed=row["epoch"],
+                       description=f"epoch {row['epoch']}: loss {row['loss']:.3f}, val AUROC {row['val_auroc']:.3f}")
+
+        doc = train_region_net(train, val, out_path, RegionTrainSettings(epochs=epochs, seed=seed or 0),
+                               progress=report)
+    out.print(f"wrote {out_path} ({doc['n_parameters']} parameters, {doc['train_seconds'] / 60:.1f} min): "
+              f"best epoch {doc['best_epoch']}, validation AUROC {doc['val_mean']['auroc']:.3f}, IoU "
+              f"{doc['val_mean']['iou']:.3f} at threshold {doc['threshold']:.2f}", highlight=False)
+
+
+@regions_app.command("evaluate")
+@handle_errors
+def regions_evaluate(
+    ycb: Annotated[Path, typer.Option("--ycb", help="YCB folder with the annotated scans")],
+    out_dir: Annotated[Path, typer.Option("--out", help="folder for the table (.md/.json) and pictures")] = Path("reports/regions"),
+    model: Annotated[str | None, typer.Option("--model", help="predictor checkpoint (default: the shipped one)")] = None,
+    objects: Annotated[str | None, typer.Option("--objects", help="comma-separated YCB ids (default: every "
+                                                                    "annotated object in the folder)")] = None,
+    pictures: Annotated[bool, typer.Option("--pictures/--no-pictures", help="a PNG per object: predicted vs annotated")] = True,
+) -> None:
+    """Score the predictor against the authored YCB regions (per-face AUROC and IoU, area
+    weighted) on objects it never trained on; objects it trained on are refused."""
+    from cograsp.training.region_eval import evaluate_regions
+
+    ids = [o.strip().removeprefix("ycb/") for o in objects.split(",")] if objects else None
+    md, _, _ = evaluate_regions(ycb, out_dir, model=model, ids=ids, pictures=pictures)
+    out.print(md.read_text(), highlight=False, markup=False)
 
 
 label_app = typer.Typer(help="Co-grasp labels of every robot/hand pair (objects/<id>/labels.h5).",
@@ -702,7 +805,7 @@ def _watch_pick(run: Path, objects: str | None, grasp: int, baseline: bool) -> N
               f"leaves the region free {bool(res.region_free[0, 0])}, lift {res.lift_m[0, 0]:.3f} m", highlight=False)
 
 
-PIPELINE_STAGES = ["objects", "render", "scenes", "complete", "robot-grasps", "hand-grasps", "label"]
+PIPELINE_STAGES = ["objects", "render", "scenes", "complete", "human-region", "robot-grasps", "hand-grasps", "label"]
 POST_STEPS = ["train", "select", "evaluate", "check"]
 
 

@@ -85,6 +85,14 @@ class CompleteConfig:
 
 
 @dataclass(frozen=True)
+class RegionConfig:
+    model: str = opt("", "human-grasp region predictor checkpoint (empty: the one shipped in the package, "
+                         "trained on procedural instances only; `cograsp regions train` makes another)")
+    threshold: float = opt(0.0, "probability at or above which a face is in the predicted region "
+                                "(0: the checkpoint's, chosen on its validation objects)", low=0.0, high=0.99)
+
+
+@dataclass(frozen=True)
 class RobotConfig:
     gripper: str = opt("robotiq_2f85", "gripper description id (datagen/gripper.py registry)")
     num: int = opt(200, "robot grasps kept per object (m)", low=1, high=100_000)
@@ -99,6 +107,9 @@ class RobotConfig:
 class HandsConfig:
     num: int = opt(20, "hand grasps delivered per object (n)", low=1, high=10_000)
     prior: bool = opt(True, "human-preference prior: hands grasp the object's human grasp region when it has one")
+    region: str = opt("auto", "region the hands are steered to: auto (the object's annotation where it has one, "
+                              "nothing where it is annotated 'anywhere', else the predicted region), annotated, "
+                              "predicted (region.h5, for every object) or none", choices=("auto", "annotated", "predicted", "none"))
     max_penetration_mm: float = opt(5.0, "acceptance: deepest hand vertex inside the object (mm)", low=0.0)
     max_object_in_hand_mm: float = opt(5.0, "acceptance: deepest object surface point inside the hand (mm); "
                                        "catches thin parts passing between hand vertices", low=0.0)
@@ -148,9 +159,10 @@ class SelectConfig:
                          choices=("mean", "min"))
     quality_share: float = opt(1.0, "share of the candidates, best robot-only quality first, that the net ranks "
                                     "(1: all; the paper prunes a grasp detector's stable grasps)", low=0.01, high=1.0)
-    hands: str = opt("blind", "hands the net selects against: blind (made without the object's annotated "
-                              "grasp region, which is ground truth for scoring only) or run (the run's hands.h5, "
-                              "made from the region: an oracle-region upper bound)", choices=("blind", "run"))
+    hands: str = opt("predicted", "hands the net selects against: predicted (made from the predicted region, "
+                                  "region.h5: the object's annotation is ground truth for scoring only), none (made "
+                                  "with no region) or run (the run's hands.h5, made from the annotation where there is "
+                                  "one: the oracle-region upper bound)", choices=("predicted", "none", "run"))
 
 
 @dataclass(frozen=True)
@@ -169,6 +181,7 @@ class Config:
     objects: ObjectsConfig = field(default_factory=ObjectsConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     complete: CompleteConfig = field(default_factory=CompleteConfig)
+    region: RegionConfig = field(default_factory=RegionConfig)
     robot: RobotConfig = field(default_factory=RobotConfig)
     hands: HandsConfig = field(default_factory=HandsConfig)
     label: LabelConfig = field(default_factory=LabelConfig)

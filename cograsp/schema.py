@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 SCHEMA_MAJOR = 1
-SCHEMA_MINOR = 1  # 1.1: hands.h5 object_in_hand_mm (two-way penetration)
+SCHEMA_MINOR = 2  # 1.1: hands.h5 object_in_hand_mm (two-way penetration); 1.2: region.h5
 SCHEMA = f"cograsp/{SCHEMA_MAJOR}.{SCHEMA_MINOR}"
 
 # Root attributes every file carries (DESIGN.md "Data").
@@ -195,6 +195,8 @@ HANDS = FileKind(
     attrs={"hand_model": "open asset id or 'mano' (user file)", "prior": "human-preference prior on/off",
            "region_used": "whether a human grasp region steered the hands",
            "n_requested": "hands asked for", "n_accepted": "hands delivered",
+           "region_source": "the region the hands were steered to: annotation | predicted | anywhere | "
+                            "none (hands.region; since cograsp/1.2)",
            "outcome": "ok | shortfall", "message": "a sentence on the outcome"},
 )
 
@@ -233,12 +235,33 @@ SELECTION = FileKind(
     ),
     attrs={"checkpoint": "checkpoint file used", "checkpoint_sha256": "its sha256",
            "aggregate": "mean | min over the hands", "top": "P requested",
-           "hands": "hands the net selected against: blind (synthesised without the annotated "
-                    "region; pair_scores' columns are those hands, not hands.h5's), run (hands.h5: "
-                    "the oracle-region bound) or run (no annotated region)"},
+           "hands": "hands the net selected against: predicted or none (synthesised from the predicted "
+                    "region or from none; pair_scores' columns are those hands, not hands.h5's) or "
+                    "run (<source> region) (hands.h5's own hands, made from that region)"},
 )
 
-CORE_KINDS = (OBJECT, VIEWS, SCENE, COMPLETION, ROBOT, HANDS, LABELS, SELECTION)
+REGION = FileKind(
+    kind="region",
+    filename="region.h5",
+    stage="human-region",
+    doc="The predicted human grasp region of one object: where a person would hold it, predicted "
+        "from its completed cloud PC^c alone (cograsp.training.affordance); the object's annotation is "
+        "never an input. The AUROC/IoU attributes compare with the annotation, for reading only.",
+    datasets=(
+        Dataset("point_prob", "f4", ("N",), "probability that a person holds the object at each PC^c point"),
+        Dataset("face_prob", "f4", ("F",), "probability per render face (of the PC^c point nearest its centroid)"),
+        Dataset("predicted", "b1", ("F",), "faces in the predicted region (face_prob >= threshold; none if "
+                "under 2% of the area)"),
+    ),
+    attrs={"model": "predictor checkpoint", "model_sha256": "its sha256",
+           "threshold": "decision threshold used", "share": "area share of faces at or above it",
+           "annotation": "the object's own region source (parts | annotation | anywhere | none)",
+           "trained_on_object": "whether the predictor trained or validated on this object id",
+           "auroc": "area-weighted per-face AUROC against the annotation (NaN: no annotated region)",
+           "iou": "area-weighted IoU of predicted and annotated region (NaN: no annotated region)"},
+)
+
+CORE_KINDS = (OBJECT, VIEWS, SCENE, COMPLETION, REGION, ROBOT, HANDS, LABELS, SELECTION)
 KINDS: dict[str, FileKind] = {k.kind: k for k in CORE_KINDS}
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
+
 from cograsp.records import ObjectRecord
 from cograsp.stages import Product, Stage, UnitContext, register
 
@@ -70,6 +72,62 @@ register(Stage(name="robot-grasps", kind="robot", sections=("robot",), reads=("o
                help="robot gripper grasp candidates with width, contacts and quality"))
 
 
+# -- the human grasp region the hands are steered to -------------------------------------------
+
+ANNOTATED_SOURCES = ("parts", "annotation")  # ObjectRecord.region_source values of a real region
+
+
+def region_stage(ctx: UnitContext) -> Product:
+    """The predicted human grasp region of one object (``region.h5``), from its completed cloud
+    alone (:mod:`cograsp.training.affordance`); beside it, for reading only, how it compares
+    with the object's annotation where there is one."""
+    import numpy as np
+
+    from cograsp.store import sha256_file
+    from cograsp.training.affordance import load_region_model, predict_region, region_metrics
+
+    rec = ObjectRecord.from_arrays(*ctx.read("object"))
+    cloud, _ = ctx.read("completion")
+    model = load_region_model(ctx.cfg.region.model)
+    pred = predict_region(model, cloud["points"], cloud["normals"], rec.vertices, rec.faces,
+                          threshold=ctx.cfg.region.threshold, rng=ctx.rng())
+    attrs = {"model": str(model.path), "model_sha256": sha256_file(model.path),
+             "threshold": float(pred["threshold"]), "share": float(pred["share"]),
+             "annotation": rec.region_source,
+             "trained_on_object": rec.object_id in model.train_objects + model.val_objects,
+             "auroc": float("nan"), "iou": float("nan")}
+    if rec.region_source in ANNOTATED_SOURCES and rec.region_mask.any():
+        tri = rec.vertices[rec.faces]
+        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+        m = region_metrics(pred["face_prob"], rec.region_mask, pred["threshold"], weights=area)
+        attrs.update({"auroc": m["auroc"], "iou": m["iou"]})
+    arrays = {"point_prob": pred["point_prob"].astype(np.float32),
+              "face_prob": pred["face_prob"].astype(np.float32), "predicted": pred["mask"]}
+    return Product(arrays, attrs, {"seconds": pred["seconds"]})
+
+
+def hands_region(rec: ObjectRecord, predicted: np.ndarray | None, choice: str):
+    """``(region_mask or None, source)``: the faces hands are steered to under ``choice``
+    (``hands.region``: auto, annotated, predicted or none) and where they came from
+    ("annotation", "predicted", "anywhere" or "none").
+
+    auto: the object's annotation (built-in parts or an authored region) where it has one;
+    nothing for an object annotated "anywhere" (fruit, boxes); the predicted region for an
+    object nobody annotated. predicted: the prediction for every object (what a deployed
+    CoGrasp knows). An empty predicted region steers nothing.
+    """
+    has_region = rec.region_source in ANNOTATED_SOURCES and rec.region_mask.any()
+    if choice == "none":
+        return None, "none"
+    if choice == "annotated" or (choice == "auto" and (has_region or rec.region_source == "anywhere")):
+        if has_region:
+            return rec.region_mask, "annotation"
+        return None, "anywhere" if rec.region_source == "anywhere" else "none"
+    if predicted is not None and predicted.any():
+        return predicted, "predicted"
+    return None, "none"
+
+
 def hand_model_id(model) -> str:
     """'mano:<file name>' for a user's MANO file, 'open-hand:<sha>' for the open asset."""
     from cograsp.store import sha256_file
@@ -103,7 +161,8 @@ def hands_stage(ctx: UnitContext) -> Product:
     rec = ObjectRecord.from_arrays(*ctx.read("object"))
     cfg = ctx.cfg.hands
     model = HandModel.default()
-    region = rec.region_mask if rec.region_mask.any() else None
+    predicted, _ = ctx.read("region")
+    region, region_source = hands_region(rec, predicted["predicted"].astype(bool), cfg.region)
     hands = hand_grasps_for(rec, cfg, cfg.num, ctx.rng(), region_mask=region, model=model)
     arrays = {
         "pose": hands.pose, "betas": hands.betas, "global_orient": hands.global_orient,
@@ -117,12 +176,16 @@ def hands_stage(ctx: UnitContext) -> Product:
     }
     arrays = {k: (v.astype(np.float32) if v.dtype.kind == "f" else v) for k, v in arrays.items()}
     attrs = {"hand_model": hand_model_id(model), "prior": bool(hands.prior),
-             "region_used": bool(hands.region_used), "n_requested": int(hands.n_requested),
+             "region_used": bool(hands.region_used), "region_source": region_source,
+             "n_requested": int(hands.n_requested),
              "n_accepted": int(hands.n_accepted), "outcome": hands.outcome,
              "message": hands.message, "params": json.dumps(hands.params, default=float)}
     return Product(arrays, attrs, {"timings": hands.stats})
 
 
-register(Stage(name="hand-grasps", kind="hands", sections=("hands",), reads=("object",),
+register(Stage(name="human-region", kind="region", sections=("region",), reads=("object", "completion"),
+               compute="cograsp.datagen.grasps:region_stage",
+               help="predicted human grasp region: where a person would hold the object (no annotation used)"))
+register(Stage(name="hand-grasps", kind="hands", sections=("hands",), reads=("object", "region"),
                compute="cograsp.datagen.grasps:hands_stage",
-               help="human (MANO-format) hand grasps, steered to the human grasp region"))
+               help="human (MANO-format) hand grasps, steered to the human grasp region (hands.region)"))

@@ -144,7 +144,7 @@ def build_builtin(object_id: str, cfg: Config, cache_dir: Path | None = None) ->
     region = pm.region_mask
     return _record_from_prepared(object_id, "builtin", family, spec.category, prepared,
                                  pm.face_parts, tuple(spec.parts), region,
-                                 "parts" if region.any() else "none",
+                                 "parts" if region.any() else "anywhere",
                                  {"family": family, "seed": seed, **pm.params})
 
 

@@ -418,23 +418,30 @@ def test_ctrl_c_in_the_pipeline_says_what_was_kept_and_how_to_resume(tmp_path):
     assert res.exit_code == 0, res.output  # what was kept is valid
 
 
-def test_selection_hands_are_blind_to_the_annotated_region(tiny_run, tmp_path):
-    """The net selects against hands made without the object's annotated grasp region (ground
-    truth for scoring only); select.hands = run is the oracle-region bound."""
+def test_selection_hands_come_from_the_predicted_region(tiny_run, tmp_path):
+    """The net selects against hands made from the region predicted from the object alone
+    (region.h5), never from the annotation (ground truth for scoring only); every file says
+    which region its hands came from; select.hands = run is the oracle-region bound."""
     folder = RunFolder(_selected_copy(tiny_run, tmp_path / "all"))
-    regions = {o: ObjectRecord.load(folder.path(o, "object")).region_mask.any() for o in folder.units("selection")}
-    assert any(regions.values())
-    for oid, has_region in regions.items():
+    for oid in folder.units("selection"):
+        rec = ObjectRecord.load(folder.path(oid, "object"))
+        region, _ = read_file(folder.path(oid, "region"), "region")
+        _, hands_attrs = read_file(folder.path(oid, "hands"), "hands")
         _, attrs = read_file(folder.path(oid, "selection"), "selection")
-        assert attrs["hands"] == ("blind" if has_region else "run (no annotated region)")
+        assert region["predicted"].shape == (len(rec.faces),)
+        # the tiny set: mug and screwdriver have part regions, the box is annotated "anywhere"
+        assert hands_attrs["region_source"] == ("annotation" if rec.region_mask.any() else "anywhere")
+        source = "predicted" if region["predicted"].any() else "none"
+        assert attrs["hands"] in (source, f"run ({source} region)")
     run = tmp_path / "oracle"
     shutil.copytree(folder.root, run)
-    oid = next(o for o, r in regions.items() if r)
+    oid = next(o for o in folder.units("selection")
+               if ObjectRecord.load(folder.path(o, "object")).region_mask.any())
     res = invoke("--quiet", "select", "--run", str(run), "--objects", oid, "--set", "select.hands=run")
     assert res.exit_code == 0, res.output
     arrays, attrs = read_file(RunFolder(run).path(oid, "selection"), "selection")
     hands, _ = read_file(RunFolder(run).path(oid, "hands"), "hands")
-    assert attrs["hands"] == "run" and arrays["pair_scores"].shape[1] == len(hands["vertices"])
+    assert attrs["hands"] == "run (annotation region)" and arrays["pair_scores"].shape[1] == len(hands["vertices"])
 
 
 def test_cross_validation_selects_each_object_with_the_net_that_never_saw_it(tiny_run, tmp_path):

@@ -10,6 +10,9 @@ random input by ``tests/test_pointnet.py``:
 * :func:`group_knn_radius` -- the ``k`` nearest points of every centre, those beyond the radius
   replaced by the nearest one (one batched distance matrix and a top-k);
   :func:`group_knn_radius_ref` loops over clouds and centres.
+* :func:`interpolate_knn` -- feature propagation of a segmentation PointNet++: features of
+  sparse points carried to dense ones by inverse-distance weights over the ``k`` nearest (one
+  batched distance matrix); :func:`interpolate_knn_ref` loops over clouds and points in float64.
 
 **Order-independent FPS.** A PointNet++ that samples from "point 0" gives a different set when
 the input points are permuted. Here the start is the point farthest from the cloud's centroid,
@@ -236,6 +239,69 @@ def group_knn_radius_ref(
             row[d2[nn] > radius * radius] = nn[0]
             out[b, s] = row
     return torch.as_tensor(out, device=points.device)
+
+
+def _pairwise_d2(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(B, S, N) squared distances of ``a`` (B, S, 3) to ``b`` (B, N, 3), as one batched
+    product of augmented points, [a, |a|^2, 1] . [-2b, 1, |b|^2] = |a - b|^2 (rounding ~1e-7
+    (|a| + |b|)^2; clamped at 0)."""
+    ones_a, ones_b = torch.ones_like(a[..., :1]), torch.ones_like(b[..., :1])
+    aa = torch.cat([a, (a * a).sum(-1, keepdim=True), ones_a], -1)
+    bb = torch.cat([-2.0 * b, ones_b, (b * b).sum(-1, keepdim=True)], -1)
+    return torch.bmm(aa, bb.transpose(1, 2)).clamp_min(0.0)
+
+
+def _check_interpolate(dense: torch.Tensor, sparse: torch.Tensor, feat: torch.Tensor, k: int) -> None:
+    for name, t in (("dense", dense), ("sparse", sparse)):
+        if t.ndim != 3 or t.shape[2] != 3:
+            raise DataError(f"{name}: expected shape (B, P, 3), got {tuple(t.shape)}")
+    if feat.ndim != 3 or feat.shape[:2] != sparse.shape[:2]:
+        raise DataError(f"features: expected shape ({sparse.shape[0]}, {sparse.shape[1]}, C), "
+                        f"got {tuple(feat.shape)}")
+    if dense.shape[0] != sparse.shape[0]:
+        raise DataError(f"batch sizes differ: dense {dense.shape[0]}, sparse {sparse.shape[0]}")
+    if not 1 <= k <= sparse.shape[1]:
+        raise ConfigError(f"k={k} neighbours asked from {sparse.shape[1]} sparse points")
+
+
+INTERPOLATE_EPS = 1e-8  # added to squared distances: a dense point on a sparse one takes its feature
+
+
+def interpolate_knn(dense: torch.Tensor, sparse: torch.Tensor, feat: torch.Tensor,
+                    k: int = 3) -> torch.Tensor:
+    """Features of ``sparse`` points carried to ``dense`` points (PointNet++ feature
+    propagation, Qi et al. 2017 eq. 2 with p = 2).
+
+    dense : (B, N, 3) float; sparse : (B, S, 3) float, same frame; feat : (B, S, C) float.
+    Returns (B, N, C): for every dense point, the weighted mean of its ``k`` nearest sparse
+    points' features, weights ``1 / (d^2 + INTERPOLATE_EPS)`` normalised to sum 1.
+    Differentiable in ``feat`` (not in the coordinates). Exact distance ties are broken by
+    ``topk``; tied neighbours have equal weights, so only a tie at the k-th place matters.
+    """
+    _check_interpolate(dense, sparse, feat, k)
+    with torch.no_grad():
+        d2, idx = _pairwise_d2(dense, sparse).topk(k, dim=2, largest=False, sorted=True)
+        w = 1.0 / (d2 + INTERPOLATE_EPS)
+        w = w / w.sum(-1, keepdim=True)  # (B, N, k)
+    return (gather_points(feat, idx) * w[..., None].to(feat.dtype)).sum(2)
+
+
+def interpolate_knn_ref(dense: torch.Tensor, sparse: torch.Tensor, feat: torch.Tensor,
+                        k: int = 3) -> torch.Tensor:
+    """Slow reference of :func:`interpolate_knn` (same signature): loops over clouds and dense
+    points, float64 differences, NumPy stable argsort (ties: lower index first)."""
+    _check_interpolate(dense, sparse, feat, k)
+    D = dense.detach().cpu().numpy().astype(np.float64)
+    S = sparse.detach().cpu().numpy().astype(np.float64)
+    F = feat.detach().cpu().numpy().astype(np.float64)
+    out = np.empty((D.shape[0], D.shape[1], F.shape[2]))
+    for b in range(D.shape[0]):
+        for i in range(D.shape[1]):
+            d2 = ((S[b] - D[b, i]) ** 2).sum(1)
+            nn = np.argsort(d2, kind="stable")[:k]
+            w = 1.0 / (d2[nn] + INTERPOLATE_EPS)
+            out[b, i] = (w[:, None] * F[b, nn]).sum(0) / w.sum()
+    return torch.as_tensor(out, dtype=feat.dtype, device=feat.device)
 
 
 def gather_points(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:

@@ -162,29 +162,34 @@ def checkpoint_for(checkpoint: Path | str, object_id: str) -> Path:
 def selection_hands(ctx: UnitContext) -> tuple[np.ndarray, str]:
     """(K, Ph, 3) hand points the net selects against, and where they came from.
 
-    ``select.hands = "blind"`` (default): an object with an annotated grasp region gets hands
-    synthesised without it (its own seed stream): the region is ground truth for scoring, and
-    a deployed CoGrasp predicts hands from the object alone. Other objects, and ``"run"``, use
-    the run's hands.h5 (made from the region where there is one: the oracle-region bound)."""
-    from cograsp.datagen.grasps import hand_grasps_for
+    ``select.hands = "predicted"`` (default): hands synthesised from the object's predicted
+    region (region.h5), as a deployed CoGrasp knows it from the object alone; the run's
+    hands.h5 when they were made from that same prediction. ``"none"``: hands made with no
+    region (own seed stream). ``"run"``: the run's hands.h5, made from the annotation where
+    there is one (the oracle-region upper bound)."""
+    from cograsp.datagen.grasps import hand_grasps_for, hands_region
     from cograsp.datagen.hand_grasps import hand_point_ids
     from cograsp.datagen.hand_model import HandModel
     from cograsp.records import ObjectRecord
 
-    hands, _ = ctx.read("hands")
+    hands, hands_attrs = ctx.read("hands")
     stored = hands["vertices"][:, hands["point_ids"]]
-    if ctx.cfg.select.hands == "run":
-        return stored, "run"
+    choice = ctx.cfg.select.hands
+    if choice == "run":
+        return stored, f"run ({hands_attrs.get('region_source', 'annotation')} region)"
     rec = ObjectRecord.from_arrays(*ctx.read("object"))
-    if not rec.region_mask.any():
-        return stored, "run (no annotated region)"
+    predicted, _ = ctx.read("region")
+    region, source = hands_region(rec, predicted["predicted"].astype(bool), choice)
+    # hands.h5 made with the same steering serves as is (its columns then match labels.h5)
+    if hands_attrs.get("region_source") in {"predicted": ("predicted",), "none": ("none", "anywhere")}[source]:
+        return stored, f"run ({source} region)"
     model = HandModel.default()
-    blind = hand_grasps_for(rec, ctx.cfg.hands, ctx.cfg.hands.num, ctx.rng("blind-hands"),
-                            region_mask=None, model=model)
-    if blind.n_accepted == 0:
-        raise DataError(f"{ctx.unit}: no hand grasp without the annotated region was accepted; "
+    made = hand_grasps_for(rec, ctx.cfg.hands, ctx.cfg.hands.num, ctx.rng(f"{choice}-hands"),
+                           region_mask=region, model=model)
+    if made.n_accepted == 0:
+        raise DataError(f"{ctx.unit}: no hand grasp from the {source} region was accepted; "
                         "set select.hands = \"run\" to select against the run's hands")
-    return blind.vertices[:, hand_point_ids(model, ctx.cfg.hands.n_points)], "blind"
+    return made.vertices[:, hand_point_ids(model, ctx.cfg.hands.n_points)], source
 
 
 def _stage_inputs(ctx: UnitContext):
@@ -237,7 +242,7 @@ def select_stage(ctx: UnitContext) -> Product:
 
 
 register(Stage(name="select", kind="selection", sections=("select", "hands"),
-               reads=("object", "robot", "hands", "completion"),
+               reads=("object", "robot", "hands", "completion", "region"),
                compute="cograsp.training.stage:select_stage",
                help="the pruning net's choice of robot grasps g_f per object"))
 
@@ -250,7 +255,7 @@ def evaluate_run(run: RunFolder, checkpoint: Path, cfg: Config, *, objects: list
     training or checkpoint choice saw): for each, ``n_hands`` fresh hand grasps (a
     seed stream of their own, never the training hands); CoGrasp, robot-centric, random and
     oracle selections scored by S_a, S_d, S_n. Writes ``reports/table1.md`` and ``.json``."""
-    from cograsp.datagen.grasps import hand_grasps_for
+    from cograsp.datagen.grasps import hand_grasps_for, hands_region
     from cograsp.datagen.hand_grasps import hand_point_ids
     from cograsp.datagen.hand_model import HandModel
     from cograsp.records import ObjectRecord
@@ -285,13 +290,19 @@ def evaluate_run(run: RunFolder, checkpoint: Path, cfg: Config, *, objects: list
             run.root, oid, fresh.vertices[:, point_ids], fresh.approach,
             n_gripper_points=cfg.robot.n_points, n_hand_points=cfg.hands.n_points,
             n_object_points=cfg.complete.n_points)
-        # what CoGrasp may see of the hands: none made from the annotated region (no region
-        # predictor yet); the run's own hands, made from it, give the oracle-region bound
-        blind = synth(cfg.hands.num, "evaluate/selection-hands", None)
-        if blind.n_accepted == 0:
-            continue
+        # what CoGrasp may see of the hands: made from the region predicted from the object
+        # alone (select.hands); the run's own hands, made from the annotation, give the
+        # oracle-region bound
+        if cfg.select.hands == "run":
+            select_points = e.select_hand_points
+        else:
+            steer, _ = hands_region(rec, _predicted_region(run, oid, rec, cfg), cfg.select.hands)
+            made = synth(cfg.hands.num, f"evaluate/selection-hands-{cfg.select.hands}", steer)
+            if made.n_accepted == 0:
+                continue
+            select_points = made.vertices[:, point_ids].astype(np.float32)
         records.append(dataclasses.replace(
-            e, select_hand_points=blind.vertices[:, point_ids].astype(np.float32),
+            e, select_hand_points=select_points,
             oracle_region_hand_points=e.select_hand_points if region is not None else None))
         ckpt = checkpoint_for(checkpoint, oid)
         if ckpt not in models:
@@ -303,6 +314,22 @@ def evaluate_run(run: RunFolder, checkpoint: Path, cfg: Config, *, objects: list
                              aggregate=cfg.select.aggregate, quality_share=cfg.select.quality_share)
     md, js = write_table1(result, run.reports)
     return md, js, result
+
+
+def _predicted_region(run: RunFolder, oid: str, rec, cfg: Config) -> np.ndarray:
+    """(F,) bool predicted region of ``oid``: the run's region.h5, else predicted now from
+    its completed cloud (runs made before the predictor)."""
+    from cograsp.store import read_file
+    from cograsp.training.affordance import load_region_model, predict_region
+
+    path = run.path(oid, "region")
+    if path.is_file():
+        return read_file(path, "region")[0]["predicted"].astype(bool)
+    cloud, _ = read_file(run.path(oid, "completion"), "completion")
+    pred = predict_region(load_region_model(cfg.region.model), cloud["points"], cloud["normals"],
+                          rec.vertices, rec.faces, threshold=cfg.region.threshold,
+                          rng=rng_for(cfg.run.seed, oid, "human-region"))
+    return pred["mask"]
 
 
 def split_of(checkpoint: Path) -> tuple[Path, dict]:

@@ -157,9 +157,10 @@ class ObjectScene:
         ``pair_scores`` (robot candidate x hand); None without a selection that matches."""
         if self.selection is None or self.labels is None:
             return None
-        if self.selection[1].get("hands") == "blind":  # columns are the selection's own hands
-            log.info("view: %s was selected against hands without the annotated region; "
-                     "net scores of hands.h5's pairs left out", self.object_id)
+        if not str(self.selection[1].get("hands", "run")).startswith("run"):
+            # columns are the selection's own hands (made from the predicted or no region)
+            log.info("view: %s was selected against its own %s hands, not hands.h5's; "
+                     "net scores of hands.h5's pairs left out", self.object_id, self.selection[1]["hands"])
             return None
         scores = np.asarray(self.selection[0]["pair_scores"], np.float64)
         table = self.labels[0]

@@ -1,0 +1,163 @@
+"""The human-grasp region predictor: its interpolation kernel and weighted AUROC against slow
+references, the canonical frame's invariances, the shipped checkpoint's provenance and quality
+on held-out procedural instances, the hand stage's region choice, and bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from cograsp.errors import DataError
+from cograsp.training import affordance as A
+from cograsp.training.ops import interpolate_knn, interpolate_knn_ref
+from cograsp.training.train import auroc
+
+TINY = A.RegionNetSettings(sa1_centres=32, sa1_k=8, sa2_centres=8, sa2_k=8, sa1_mlp=(8, 16),
+                           sa2_mlp=(16, 16), global_mlp=(16,), fp2_mlp=(16,), fp1_mlp=(16,), fp0_mlp=(8,))
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_interpolation_equals_reference(k):
+    g = torch.Generator().manual_seed(0)
+    dense, sparse = torch.randn(3, 200, 3, generator=g), torch.randn(3, 40, 3, generator=g)
+    feat = torch.randn(3, 40, 5, generator=g)
+    fast = interpolate_knn(dense, sparse, feat, k)
+    assert fast.shape == (3, 200, 5)
+    assert torch.allclose(fast, interpolate_knn_ref(dense, sparse, feat, k), atol=1e-5)
+
+
+def test_interpolation_golden_case():
+    # a dense point on a sparse one takes its feature; one midway between two takes their mean
+    sparse = torch.tensor([[[0.0, 0, 0], [2.0, 0, 0], [10.0, 0, 0]]])
+    feat = torch.tensor([[[1.0], [3.0], [100.0]]])
+    dense = torch.tensor([[[0.0, 0, 0], [1.0, 0, 0]]])
+    out = interpolate_knn(dense, sparse, feat, k=2)[0, :, 0]
+    assert out[0] == pytest.approx(1.0, abs=1e-6) and out[1] == pytest.approx(2.0, abs=1e-6)
+    with pytest.raises(DataError, match="features"):
+        interpolate_knn(dense, sparse, feat[:, :2], k=2)
+
+
+def test_weighted_auroc_golden_and_against_replication():
+    score = np.array([0.1, 0.4, 0.35, 0.8])
+    labels = np.array([False, False, True, True])
+    # pairs (pos, neg): 0.35>0.1, 0.35<0.4, 0.8>0.1, 0.8>0.4 -> 3 of 4
+    assert A._weighted_auroc(score, labels, np.ones(4)) == pytest.approx(0.75)
+    assert A._weighted_auroc(score, labels, np.ones(4)) == pytest.approx(auroc(score, labels))
+    # integer weights equal the unweighted AUROC of the items repeated that often (ties included)
+    rng = np.random.default_rng(1)
+    s = np.round(rng.random(60), 1)
+    y = rng.random(60) < 0.4
+    w = rng.integers(1, 4, 60)
+    assert A._weighted_auroc(s, y, w.astype(float)) == pytest.approx(auroc(np.repeat(s, w), np.repeat(y, w)))
+
+
+def _bumpy_cloud(n=1500, seed=0):
+    """Points and normals of an asymmetric ellipsoid with a bump (a stable canonical frame)."""
+    rng = np.random.default_rng(seed)
+    u = rng.normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    axes = np.array([0.12, 0.05, 0.02])
+    bump = 1 + 0.8 * np.exp(-((u[:, 0] - 1) ** 2) / 0.1)
+    p = u * axes * bump[:, None]
+    return p, u / axes  # unnormalised normals of the ellipsoid (enough for an invariance test)
+
+
+def _rotation(seed):
+    q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(3, 3)))
+    return q * np.sign(np.linalg.det(q))
+
+
+def test_prediction_is_invariant_to_pose_and_point_order():
+    p, n = _bumpy_cloud()
+    net = A.RegionNet(TINY, generator=torch.Generator().manual_seed(0)).eval()
+    base = A.predict_points(net, p, n, n_points=len(p))
+    rot, shift = _rotation(3), np.array([0.3, -1.0, 0.5])
+    moved = A.predict_points(net, p @ rot.T + shift, n @ rot.T, n_points=len(p))
+    assert np.allclose(base, moved, atol=1e-4)
+    perm = np.random.default_rng(2).permutation(len(p))
+    assert np.allclose(A.predict_points(net, p[perm], n[perm], n_points=len(p)), base[perm], atol=1e-4)
+    # the canonical frame is proper and puts the longest extent on x
+    frame, scale = A.canonical_frame(p)
+    assert np.linalg.det(frame[:3, :3]) == pytest.approx(1.0)
+    assert abs(frame[:3, 0] @ [1, 0, 0]) > 0.99 and scale == pytest.approx(np.linalg.norm(p - p.mean(0), axis=1).max())
+
+
+def test_shipped_predictor_never_saw_the_default_set_or_ycb_and_finds_handles():
+    """Provenance from the checkpoint itself, and quality on instances it never saw: mean
+    per-point AUROC over one fresh instance per region family."""
+    m = A.load_region_model()
+    assert m.path == A.shipped_model_path() and 0 < m.threshold < 1
+    seen = m.train_objects + m.val_objects
+    assert seen and not any(o.endswith("-0") or o.startswith("ycb/") for o in seen)
+    fresh = A.procedural_samples([987_654], 1024, np.random.default_rng(0))
+    assert not {s.object_id for s in fresh} & set(seen)
+    scores = [A.region_metrics(A.predict_points(m.net, s.points, s.normals), s.labels, m.threshold)
+              for s in fresh]
+    assert np.mean([s["auroc"] for s in scores]) > 0.85
+    assert np.mean([s["iou"] for s in scores]) > 0.5
+
+
+def test_training_writes_a_checkpoint_that_loads_and_refuses_overlap(tmp_path):
+    rng = np.random.default_rng(0)
+    train = A.procedural_samples([1000, 1001], 256, rng, families=["mug", "knife"])
+    val = A.procedural_samples([50_000], 256, rng, families=["mug", "knife"])
+    settings = A.RegionTrainSettings(epochs=1, batch=4, n_points=128, net=TINY)
+    doc = A.train_region_net(train, val, tmp_path / "r.pt", settings)
+    assert doc["train_objects"] == ["builtin/knife-1000", "builtin/knife-1001", "builtin/mug-1000", "builtin/mug-1001"]
+    assert (tmp_path / "r.json").is_file() and 0 < doc["threshold"] < 1
+    m = A.load_region_model(tmp_path / "r.pt")
+    pred = A.predict_region(m, val[0].points, val[0].normals, *_mesh("mug", 50_000))
+    assert pred["face_prob"].shape == pred["mask"].shape and 0 <= pred["share"] <= 1
+    with pytest.raises(DataError, match="both trained on and validated on"):
+        A.train_region_net(train, train[:1], tmp_path / "x.pt", settings)
+
+
+def _mesh(family, seed):
+    from cograsp.datasets.procedural import generate
+
+    pm = generate(family, seed)
+    return pm.vertices, pm.faces
+
+
+def test_bad_input_names_the_problem(tmp_path):
+    bad = tmp_path / "broken.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(DataError, match="broken.pt"):
+        A.load_region_model(bad)
+    with pytest.raises(DataError, match="no human-grasp region predictor"):
+        A.load_region_model(tmp_path / "missing.pt")
+    p, n = _bumpy_cloud(100)
+    p[3, 1] = np.nan
+    net = A.RegionNet(TINY)
+    with pytest.raises(DataError, match="NaN"):
+        A.predict_points(net, p, n)
+    with pytest.raises(DataError, match="normals"):
+        A.predict_points(net, p[:50], n[:40])
+
+
+class _Rec:
+    def __init__(self, source, mask):
+        self.region_source, self.region_mask = source, np.asarray(mask, bool)
+
+
+@pytest.mark.parametrize("source,mask,choice,expected", [
+    ("parts", [1, 0, 0], "auto", ("annotation", [1, 0, 0])),
+    ("annotation", [1, 0, 0], "auto", ("annotation", [1, 0, 0])),
+    ("anywhere", [0, 0, 0], "auto", ("anywhere", None)),
+    ("none", [0, 0, 0], "auto", ("predicted", [0, 1, 1])),
+    ("parts", [1, 0, 0], "predicted", ("predicted", [0, 1, 1])),
+    ("anywhere", [0, 0, 0], "predicted", ("predicted", [0, 1, 1])),
+    ("parts", [1, 0, 0], "annotated", ("annotation", [1, 0, 0])),
+    ("none", [0, 0, 0], "annotated", ("none", None)),
+    ("parts", [1, 0, 0], "none", ("none", None)),
+])
+def test_hands_region_choice(source, mask, choice, expected):
+    from cograsp.datagen.grasps import hands_region
+
+    region, got = hands_region(_Rec(source, mask), np.array([0, 1, 1], bool), choice)
+    assert got == expected[0]
+    assert (region is None) if expected[1] is None else np.array_equal(region, np.asarray(expected[1], bool))
+    # an empty prediction steers nothing
+    if expected[0] == "predicted":
+        assert hands_region(_Rec(source, mask), np.zeros(3, bool), choice) == (None, "none")
