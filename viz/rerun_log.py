@@ -4,7 +4,16 @@ The tree (DESIGN.md "Data"), every path declared once below::
 
     world                          right-handed, z up (static ViewCoordinates)
     world/object                   world_from_object; the render mesh coloured by part label,
-                                   the human grasp region highlighted
+                                   the annotated human grasp region highlighted orange
+    world/region                   world_from_object; the predicted human grasp region
+                                   (region.h5): the render mesh, each face coloured by its
+                                   face_prob on the viridis map over the fixed range [0, 1]
+                                   (dark purple 0 -> yellow 1); shown only in its own 3-D view,
+                                   since it lies exactly on world/object
+    world/region/predicted         line segments, white: the border of the predicted faces
+                                   (face_prob >= threshold; none when the region is empty)
+    world/region/annotated         line segments, orange: the border of the annotated region,
+                                   to compare with (none for anywhere / unannotated objects)
     world/views/<i>                world_from_camera of partial view i
     world/views/<i>/image          pinhole (OpenCV camera frame) with the depth image beneath
     world/views/<i>/image/depth    z-depth, metres
@@ -22,6 +31,11 @@ The tree (DESIGN.md "Data"), every path declared once below::
     world/picks/<method>/<j>       object_from_gripper of checked grasp j (``cograsp`` or
                                    ``robot-centric``), PC^g coloured by its success over trials
     pairs/object                   text: the object's name, parts and counts
+    pairs/region                   text: the predicted region's threshold, area share, AUROC
+                                   and IoU against the annotation, and whether the predictor
+                                   trained on this object
+    pairs/hands                    text: how many hands, and which region steered them
+                                   (hands.h5 region_source)
     pairs/current                  text: the current pair's S_d, S_a, S_n, label, net score,
                                    annotator verdicts
     pairs/scores/<name>            scalars along the pair timeline (S_d, S_a, S_n, label, net)
@@ -66,6 +80,9 @@ if TYPE_CHECKING:
 # ---------------------------------------------------------------------------------------------
 WORLD = "world"
 OBJECT = "world/object"
+REGION = "world/region"
+REGION_PREDICTED = "world/region/predicted"
+REGION_ANNOTATED = "world/region/annotated"
 VIEWS = "world/views"
 GRASPS = "world/grasps"
 ROBOT = "world/grasps/robot"
@@ -78,6 +95,8 @@ PICK_TEXT = "picks"
 PICK_RATES = "picks/rates"
 PAIRS = "pairs"
 OBJECT_TEXT = "pairs/object"
+REGION_TEXT = "pairs/region"
+HANDS_TEXT = "pairs/hands"
 PAIR_TEXT = "pairs/current"
 SCORES = "pairs/scores"
 HIST = "pairs/hist"
@@ -90,8 +109,8 @@ TIMELINE_STEP = "step"
 
 # Entities that hold one object's data; cleared when the next object starts.
 PICK_METHODS = ("cograsp", "robot-centric")
-PER_OBJECT = (OBJECT, VIEWS, GRASPS, PAIR, PICKS, OBJECT_TEXT, PAIR_TEXT, HIST, BALANCE,
-              *(f"{PICK_TEXT}/{m}" for m in PICK_METHODS))
+PER_OBJECT = (OBJECT, REGION, VIEWS, GRASPS, PAIR, PICKS, OBJECT_TEXT, REGION_TEXT, HANDS_TEXT,
+              PAIR_TEXT, HIST, BALANCE, *(f"{PICK_TEXT}/{m}" for m in PICK_METHODS))
 
 
 # Temporal entities logged under PER_OBJECT, per recording, until the next object clears them.
@@ -124,6 +143,18 @@ PART_COLORS = np.array(
 )
 REGION_COLOR = np.array([255, 112, 0], np.uint8)  # human grasp region
 REGION_MIX = 0.65  # share of REGION_COLOR in a region face's colour
+REGION_COLORMAP = "viridis"  # perceptual map of face_prob (matplotlib), over [0, 1]
+PREDICTED_BORDER_COLOR = (255, 255, 255, 255)
+ANNOTATED_BORDER_COLOR = (255, 112, 0, 255)  # REGION_COLOR
+BORDER_RADIUS_M = 0.0006
+WELD_TOLERANCE_M = 1e-6  # vertices closer than this are one vertex when tracing a border
+# hands.h5 region_source -> what steered the hands, as the text panels say it
+HAND_REGION_TEXT = {
+    "annotation": "the annotated region",
+    "predicted": "the predicted region (region.h5)",
+    "anywhere": "no region: the object is annotated as held anywhere",
+    "none": "no region (unsteered)",
+}
 HAND_COLOR = (236, 188, 160, 255)
 HAND_ALL_COLOR = (236, 188, 160, 90)  # hands in "all grasps": translucent, the arrow is coloured
 PAIR_GRIPPER_COLOR = (60, 60, 70, 255)
@@ -219,6 +250,114 @@ def part_face_colors(face_parts: np.ndarray, region_mask: np.ndarray) -> np.ndar
     return rgb.astype(np.uint8)
 
 
+def prob_colors(values: np.ndarray) -> np.ndarray:
+    """(n, 3) uint8: values (n,) in [0, 1] on :data:`REGION_COLORMAP` over the fixed range
+    [0, 1] (not rescaled per object, so the same colour is the same probability everywhere;
+    NaN -> grey). matplotlib is a core dependency, imported only here."""
+    from matplotlib import colormaps
+
+    v = np.asarray(values, np.float64)
+    rgba = colormaps[REGION_COLORMAP](np.clip(np.nan_to_num(v, nan=0.0), 0.0, 1.0))
+    out = np.round(255 * np.asarray(rgba)[:, :3]).astype(np.uint8)
+    out[np.isnan(v)] = (150, 150, 150)
+    return out
+
+
+def region_border(vertices: np.ndarray, faces: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(E, 2, 3) the border of a face region as line segments: the edges that exactly one
+    region face has (so also the region's share of an open mesh border).
+
+    vertices : (V, 3); faces : (F, 3) int; mask : (F,) bool. Vertices within
+    :data:`WELD_TOLERANCE_M` are welded first, so texture seams of a scan are no border.
+    """
+    vertices = np.asarray(vertices, np.float64)
+    faces = np.asarray(faces, np.int64)
+    mask = np.asarray(mask, bool)
+    if len(mask) != len(faces):
+        raise DataError(f"region mask of {len(mask)} faces for a mesh of {len(faces)}")
+    if not mask.any():
+        return np.zeros((0, 2, 3))
+    # weld: one id per distinct position (rounded to the tolerance)
+    _, weld = np.unique(np.round(vertices / WELD_TOLERANCE_M), axis=0, return_inverse=True)
+    tri = weld.reshape(-1)[faces[mask]]  # (R, 3) welded ids of the region faces
+    first = faces[mask]  # (R, 3) original ids, for the positions
+    edges = np.stack([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]], axis=1).reshape(-1, 2)
+    ends = np.stack([first[:, [0, 1]], first[:, [1, 2]], first[:, [2, 0]]], axis=1).reshape(-1, 2)
+    # an edge is a border edge when it occurs once among the region's faces
+    _, inverse, counts = np.unique(np.sort(edges, axis=1), axis=0, return_inverse=True,
+                                   return_counts=True)
+    once = counts[inverse.reshape(-1)] == 1
+    return vertices[ends[once]]
+
+
+def region_markdown(obj: ObjectRecord) -> str:
+    """The object text's line on its *annotated* human grasp region."""
+    n_region = int(np.asarray(obj.region_mask, bool).sum())
+    if obj.region_source == "anywhere":
+        return ("human grasp region: annotated as held anywhere (no particular holding part; "
+                "no faces kept free)")
+    if n_region == 0:
+        return f"human grasp region: not annotated ({obj.region_source}; no faces kept free)"
+    return (f"human grasp region: {n_region} of {len(obj.faces)} faces ({obj.region_source}), "
+            "drawn orange")
+
+
+def hand_region_text(attrs: Mapping[str, Any] | None) -> str:
+    """What steered an object's hands, from hands.h5's ``region_source``."""
+    source = None if attrs is None else attrs.get("region_source")
+    if source is None:
+        return "not recorded (hands.h5 written before cograsp/1.2)"
+    return HAND_REGION_TEXT.get(str(source), str(source))
+
+
+def _finite(attrs: Mapping[str, Any], name: str) -> float | None:
+    try:
+        value = float(attrs.get(name, "nan"))
+    except (TypeError, ValueError):
+        return None
+    return value if np.isfinite(value) else None
+
+
+def predicted_region_markdown(obj: ObjectRecord, region: Mapping[str, np.ndarray],
+                              attrs: Mapping[str, Any]) -> str:
+    """The text panel of the predicted region (region.h5 of ``obj``)."""
+    from pathlib import PurePath
+
+    predicted = np.asarray(region["predicted"], bool)
+    threshold = _finite(attrs, "threshold")
+    share = _finite(attrs, "share")
+    thr = "?" if threshold is None else f"{threshold:.2f}"
+    model = PurePath(str(attrs.get("model", "?"))).name
+    sha = str(attrs.get("model_sha256", ""))[:12]
+    lines = [f"### {obj.object_id}: predicted human grasp region", "",
+             f"model `{model}`" + (f" (sha256 {sha})" if sha else "") + f", threshold {thr}", ""]
+    if predicted.any():
+        area = "" if share is None else f", {share:.1%} of the surface area"
+        lines.append(f"**{int(predicted.sum())} of {len(predicted)} faces** predicted{area} "
+                     "(white border)")
+    elif share:
+        lines.append(f"**no region predicted**: the faces at or above the threshold cover only "
+                     f"{share:.1%} of the area, under the predictor's minimum")
+    else:
+        lines.append("**no region predicted**: no face reaches the threshold")
+    auroc, iou = _finite(attrs, "auroc"), _finite(attrs, "iou")
+    annotation = str(attrs.get("annotation", obj.region_source))
+    lines.append("")
+    if auroc is not None or iou is not None:
+        scores = ", ".join(f"{name} {v:.3f}" for name, v in (("AUROC", auroc), ("IoU", iou))
+                           if v is not None)
+        lines.append(f"vs the annotation ({annotation}, orange border): {scores}")
+    elif annotation == "anywhere":
+        lines.append("not compared: the object is annotated as held anywhere")
+    else:
+        lines.append(f"not compared: the object has no annotated region ({annotation})")
+    if bool(attrs.get("trained_on_object", False)):
+        lines += ["", "**trained on this object**: the predictor saw it in training or "
+                  "validation, so these scores flatter it"]
+    lines += ["", f"colours: face_prob on {REGION_COLORMAP}, 0 (dark purple) to 1 (yellow)"]
+    return "\n".join(lines)
+
+
 # ---------------------------------------------------------------------------------------------
 # The log functions, one per record type
 # ---------------------------------------------------------------------------------------------
@@ -267,18 +406,64 @@ def log_object(rec: rr.RecordingStream, obj: ObjectRecord) -> None:
         OBJECT,
         rr_mod.Mesh3D(vertex_positions=positions, triangle_indices=tri, vertex_colors=colors),
     )
-    n_region = int(np.asarray(obj.region_mask, bool).sum())
     parts = ", ".join(f"{i}: {n}" for i, n in enumerate(obj.part_names))
     _log(
         rec,
         OBJECT_TEXT,
         rr_mod.TextDocument(
             f"### {obj.object_id}\n\n{obj.name} ({obj.category}, {obj.source}), "
-            f"{obj.mass_kg * 1e3:.0f} g\n\nparts: {parts}\n\nhuman grasp region: {n_region} of "
-            f"{len(obj.faces)} faces ({obj.region_source}), drawn orange",
+            f"{obj.mass_kg * 1e3:.0f} g\n\nparts: {parts}\n\n{region_markdown(obj)}",
             media_type="text/markdown",
         ),
     )
+
+
+def log_region(
+    rec: rr.RecordingStream,
+    obj: ObjectRecord,
+    region: Mapping[str, np.ndarray],
+    attrs: Mapping[str, Any],
+) -> int:
+    """The predicted human grasp region of ``obj``: its render mesh under ``world/region``
+    (``world_from_object``), each face coloured by ``face_prob`` (:func:`prob_colors`), the
+    border of the predicted faces (white) and of the annotated region (orange), and the text
+    panel ``pairs/region``.
+
+    region : the datasets of ``region.h5`` (``face_prob`` (F,) float in [0, 1], ``predicted``
+        (F,) bool, over the render faces of ``obj``); attrs : its attributes
+    Returns the number of predicted faces.
+    """
+    rr_mod = _rr()
+    face_prob = np.asarray(region["face_prob"], np.float64)
+    predicted = np.asarray(region["predicted"], bool)
+    n_faces = len(obj.faces)
+    if face_prob.shape != (n_faces,) or predicted.shape != (n_faces,):
+        raise DataError(
+            f"{obj.object_id}: region.h5 has face_prob {face_prob.shape} and predicted "
+            f"{predicted.shape} for a render mesh of {n_faces} faces (stale region.h5?)"
+        )
+    _log(rec, REGION, transform(rr_mod, np.asarray(obj.world_from_object, np.float64)))
+    positions, tri, colors = face_colored_mesh(obj.vertices, obj.faces, prob_colors(face_prob))
+    _log(
+        rec,
+        REGION,
+        rr_mod.Mesh3D(vertex_positions=positions, triangle_indices=tri, vertex_colors=colors),
+    )
+    for path, mask, color in (
+        (REGION_PREDICTED, predicted, PREDICTED_BORDER_COLOR),
+        (REGION_ANNOTATED, np.asarray(obj.region_mask, bool), ANNOTATED_BORDER_COLOR),
+    ):
+        segments = region_border(obj.vertices, obj.faces, mask)
+        # an empty region logs no strips, which also hides the previous object's border
+        _log(rec, path, rr_mod.LineStrips3D(segments, radii=BORDER_RADIUS_M, colors=color))
+    _log(
+        rec,
+        REGION_TEXT,
+        rr_mod.TextDocument(
+            predicted_region_markdown(obj, region, attrs), media_type="text/markdown"
+        ),
+    )
+    return int(predicted.sum())
 
 
 def log_views(
@@ -370,17 +555,35 @@ def _palm_origin(vertices: np.ndarray) -> np.ndarray:
 
 
 def log_hands(
-    rec: rr.RecordingStream, hands: Mapping[str, np.ndarray], *, share: np.ndarray | None = None
+    rec: rr.RecordingStream,
+    hands: Mapping[str, np.ndarray],
+    *,
+    share: np.ndarray | None = None,
+    attrs: Mapping[str, Any] | None = None,
 ) -> int:
     """Every hand grasp as its stored mesh (object frame, translucent skin) with its approach
     ``a_h`` arrow, the arrow coloured by the hand's share of positive pairs when ``share`` (n,)
-    is given.
+    is given; with hands.h5's ``attrs``, the text panel ``pairs/hands``: how many hands and
+    which region steered them (``region_source``).
 
     hands : the datasets of ``hands.h5`` (``vertices`` (n, V, 3), ``faces`` (F, 3),
         ``approach`` (n, 3) unit, object frame)
     Returns n.
     """
     rr_mod = _rr()
+    if attrs is not None:
+        n_req = attrs.get("n_requested")
+        of = "" if n_req is None else f" of {int(n_req)} requested"
+        message = str(attrs.get("message", "")).strip()
+        _log(
+            rec,
+            HANDS_TEXT,
+            rr_mod.TextDocument(
+                f"### hands: {len(hands['vertices'])}{of}\n\nsteered by: "
+                f"**{hand_region_text(attrs)}**" + (f"\n\n{message}" if message else ""),
+                media_type="text/markdown",
+            ),
+        )
     vertices = np.asarray(hands["vertices"], np.float32)
     faces = np.asarray(hands["faces"], np.uint32)
     approach = np.asarray(hands["approach"], np.float64)
@@ -533,6 +736,7 @@ class PairRecord:
     hand_vertices : (V, 3); hand_approach : (3,) unit a_h
     net_score : the pruning net's score, or None
     verdicts : annotator verdicts of this pair (``cograsp.viz.review.Verdict``), oldest first
+    hand_region : what steered the object's hands (:func:`hand_region_text`), or None
     """
 
     object_id: str
@@ -552,6 +756,7 @@ class PairRecord:
     hand_approach: np.ndarray | None = None
     net_score: float | None = None
     verdicts: Sequence[Any] = field(default_factory=tuple)
+    hand_region: str | None = None
 
 
 def pair_markdown(pair: PairRecord) -> str:
@@ -560,6 +765,7 @@ def pair_markdown(pair: PairRecord) -> str:
     lines = [
         f"### {pair.object_id}: pair {pair.row}",
         f"robot grasp **{pair.robot_index}**, hand **{pair.hand_index}**",
+        *([f"hands steered by: {pair.hand_region}"] if pair.hand_region else []),
         "",
         "| score | value | threshold | passes |",
         "|---|---|---|---|",
