@@ -277,7 +277,20 @@ class RerunSink:
             if labels is None
             else rl.share_positive(labels, len(hands["vertices"]), "hand_index")
         )
-        rl.log_hands(self._at(object_id), hands, share=share)
+        rl.log_hands(self._at(object_id), hands, share=share, attrs=attrs)
+
+    def log_region(
+        self, object_id: str, region: Mapping[str, np.ndarray], attrs: Mapping[str, Any],
+        obj: ObjectRecord | None = None,
+    ) -> None:
+        """The predicted region of an object; ``obj`` (its record) defaults to the one this
+        sink logged."""
+        if not self.enabled:
+            return
+        obj = obj if obj is not None else self._objects.get(object_id)
+        if obj is None:
+            raise DataError(f"{object_id}: the predicted region needs the object's record")
+        rl.log_region(self._at(object_id), obj, region, attrs)
 
     def log_labels(
         self,
@@ -336,14 +349,19 @@ class RerunSink:
         if kind == "object":
             self.log_object(ObjectRecord.load(path))
             return
-        if kind not in ("views", "robot", "hands", "labels", "picks", "picks_baseline"):
+        if kind not in ("views", "region", "robot", "hands", "labels", "picks", "picks_baseline"):
             return
         arrays, attrs = read_file(path, kind)
+        obj = None
+        if kind == "region" and object_id not in self._objects:
+            # a resumed pipeline streams the regions of objects it did not rebuild
+            obj = ObjectRecord.load(run.path(object_id, "object"))
         labels = None
         if kind in ("robot", "hands") and run.path(object_id, "labels").is_file():
             labels = read_file(run.path(object_id, "labels"), "labels")[0]
         {
             "views": lambda: self.log_views(object_id, arrays, attrs),
+            "region": lambda: self.log_region(object_id, arrays, attrs, obj),
             "robot": lambda: self.log_robot_grasps(object_id, arrays, attrs, labels),
             "hands": lambda: self.log_hands(object_id, arrays, attrs, labels),
             "labels": lambda: self.log_labels(object_id, arrays, attrs),

@@ -1,10 +1,11 @@
 """``cograsp view``: a run in Rerun, one robot/hand pair per step of the ``pair`` timeline.
 
 For every selected object (in id order) the recording holds, at the step of its first pair:
-the object mesh coloured by part with the human grasp region highlighted, its partial views
+the object mesh coloured by part with the annotated human grasp region highlighted, the
+predicted region (region.h5, when the run has one) in its own 3-D tab, its partial views
 (depth images under OpenCV pinholes, per-view clouds), every robot grasp as ``PC^g`` coloured
-by its share of positive pairs, every hand mesh with its ``a_h`` arrow, histograms of S_d and
-S_a and the label balance. Then each selected pair gets one step: the pair's gripper (collision
+by its share of positive pairs, every hand mesh with its ``a_h`` arrow and the region that
+steered the hands, histograms of S_d and S_a and the label balance. Then each selected pair gets one step: the pair's gripper (collision
 meshes posed by forward kinematics at its opening) and hand in ``world/pair``, its scores,
 label, net score and annotator verdicts in ``pairs/current`` and ``pairs/scores``. The default
 blueprint lays this out so the user arranges nothing.
@@ -127,6 +128,7 @@ class ObjectScene:
     labels: tuple[dict[str, np.ndarray], dict[str, Any]] | None
     selection: tuple[dict[str, np.ndarray], dict[str, Any]] | None = None
     picks: dict[str, tuple[dict[str, np.ndarray], dict[str, Any]]] = field(default_factory=dict)
+    region: tuple[dict[str, np.ndarray], dict[str, Any]] | None = None
 
     @classmethod
     def load(cls, run: Path, object_id: str) -> ObjectScene:
@@ -149,8 +151,14 @@ class ObjectScene:
         record = ObjectRecord.load(obj_path) if obj_path.is_file() else None
         picks = {m: p for m, k in zip(rl.PICK_METHODS, ("picks", "picks_baseline"), strict=True)
                  if (p := optional(k)) is not None}
+        region = optional("region")
+        if region is not None and record is not None and len(region[0]["face_prob"]) != len(record.faces):
+            log.warning("view: %s has %d face probabilities for %d render faces (stale?); left out",
+                        folder.path(object_id, "region"), len(region[0]["face_prob"]),
+                        len(record.faces))
+            region = None
         return cls(object_id, record, opt("views"), opt("robot"), opt("hands"), opt("labels"),
-                   optional("selection"), picks)
+                   optional("selection"), picks, region)
 
     def net_scores(self) -> np.ndarray | None:
         """(P,) the pruning net's score of every row of labels.h5, from selection.h5's
@@ -224,6 +232,7 @@ class ObjectScene:
             hand_approach=appr,
             net_score=net_score,
             verdicts=tuple(verdicts),
+            hand_region=None if self.hands is None else rl.hand_region_text(self.hands[1]),
         )
 
 
@@ -233,6 +242,8 @@ def log_scene(rec: rr.RecordingStream, scene: ObjectScene, gripper: Any | None) 
     rl.log_object_start(rec)
     if scene.record is not None:
         rl.log_object(rec, scene.record)
+        if scene.region is not None:
+            rl.log_region(rec, scene.record, *scene.region)
     if scene.views is not None:
         rl.log_views(rec, *scene.views)
     if scene.robot is not None and gripper is not None:
@@ -248,7 +259,7 @@ def log_scene(rec: rr.RecordingStream, scene: ObjectScene, gripper: Any | None) 
             if labels is None
             else rl.share_positive(labels, len(scene.hands[0]["vertices"]), "hand_index")
         )
-        rl.log_hands(rec, scene.hands[0], share=share)
+        rl.log_hands(rec, scene.hands[0], share=share, attrs=scene.hands[1])
     if scene.picks and gripper is not None:
         from cograsp.labelers.picks import FAILURE_TYPES
 
@@ -281,7 +292,8 @@ def default_blueprint(
     active_3d: str | None = None,
 ) -> Any:
     """Left: the 3-D world (tabs: the current pair, all robot grasps, all hands, the pick
-    checks, the depth views); right: the pair's and the object's text and the pick tables,
+    checks, the predicted human grasp region, the depth views); right: the pair's, the
+    object's, the predicted region's and the hands' text and the pick tables,
     then (tabs) the scores along the ``pair`` timeline, the training curves and the objects'
     pick rates, then the object's histograms; below: the time panel on ``timeline`` (``pair``
     for ``cograsp view``, ``object`` for a streamed run; the review loop uses its own,
@@ -300,10 +312,12 @@ def default_blueprint(
             ),
         )
 
-    pair_3d = world_view("current pair", rl.GRASPS, rl.PICKS)
-    robots_3d = world_view("robot grasps", rl.PAIR, rl.VIEWS, rl.HAND, rl.PICKS)
-    hands_3d = world_view("hands", rl.PAIR, rl.VIEWS, rl.ROBOT, rl.PICKS)
-    picks_3d = world_view("pick checks", rl.PAIR, rl.VIEWS, rl.GRASPS)
+    # world/region lies exactly on world/object: the two never share a view
+    pair_3d = world_view("current pair", rl.REGION, rl.GRASPS, rl.PICKS)
+    robots_3d = world_view("robot grasps", rl.REGION, rl.PAIR, rl.VIEWS, rl.HAND, rl.PICKS)
+    hands_3d = world_view("hands", rl.REGION, rl.PAIR, rl.VIEWS, rl.ROBOT, rl.PICKS)
+    picks_3d = world_view("pick checks", rl.REGION, rl.PAIR, rl.VIEWS, rl.GRASPS)
+    region_3d = world_view("predicted region", rl.OBJECT, rl.PAIR, rl.VIEWS, rl.GRASPS, rl.PICKS)
     depth = [
         rrb.Spatial2DView(name=f"depth {i}", origin=f"{rl.VIEWS}/{i}/image")
         for i in range(min(max(n_views, 0), MAX_VIEW_PANELS))
@@ -315,11 +329,14 @@ def default_blueprint(
     )
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Tabs(pair_3d, robots_3d, hands_3d, picks_3d, *depth, active_tab=active_3d),
+            rrb.Tabs(pair_3d, robots_3d, hands_3d, picks_3d, region_3d, *depth,
+                     active_tab=active_3d),
             rrb.Vertical(
                 rrb.Tabs(
                     rrb.TextDocumentView(name="pair", origin=rl.PAIR_TEXT),
                     rrb.TextDocumentView(name="object", origin=rl.OBJECT_TEXT),
+                    rrb.TextDocumentView(name="predicted region", origin=rl.REGION_TEXT),
+                    rrb.TextDocumentView(name="hands", origin=rl.HANDS_TEXT),
                     *[
                         rrb.TextDocumentView(name=f"picks: {m}", origin=f"{rl.PICK_TEXT}/{m}")
                         for m in rl.PICK_METHODS
