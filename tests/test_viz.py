@@ -1,8 +1,10 @@
 """Rerun viewing: the ``--rerun`` option, the fixed entity tree of a saved recording (read back
 with Rerun's own reader and ``rerun rrd verify``), the stage stream and the CLI.
 
-The run is real for objects, views and completion (the tiny preset); robot.h5, hands.h5 and
-labels.h5 are synthetic but schema-valid (tests/test_review.py writes them).
+The run is real for objects, views, completion and the predicted region (the tiny preset, the
+shipped predictor); robot.h5, hands.h5 and labels.h5 are synthetic but schema-valid
+(tests/test_review.py writes them). builtin/box-0 is annotated "anywhere", builtin/mug-0 has its
+handle as the region.
 """
 
 from __future__ import annotations
@@ -79,7 +81,7 @@ def run(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("viz") / "run"
     summaries = run_stages(
         RunFolder(root),
-        ["objects", "render", "complete"],
+        ["objects", "render", "complete", "human-region"],
         sorted(OBJECTS),
         build_config(preset="tiny"),
         executor="serial",
@@ -211,6 +213,100 @@ def test_saved_recording_holds_the_entity_tree(run, saved):
         assert len(with_component(data[path], "BarChart:values")) == len(ids)
 
 
+def packed(rgb: np.ndarray) -> list[int]:
+    """(n, 3) uint8 colours as the chunk reader gives them: packed RGBA, opaque."""
+    rgb = np.asarray(rgb, np.int64)
+    return (rgb[:, 0] << 24 | rgb[:, 1] << 16 | rgb[:, 2] << 8 | 255).tolist()
+
+
+def test_saved_recording_shows_the_predicted_region(run, saved):
+    path, summary = saved
+    data = read_rrd(path)
+    folder = RunFolder(run)
+    ids = sorted(OBJECTS)
+    meshes = with_component(data["/world/region"], "Mesh3D:vertex_positions")
+    poses = with_component(data["/world/region"], "Transform3D:translation")
+    borders = {name: with_component(data[f"/world/region/{name}"], "LineStrips3D:strips")
+               for name in ("predicted", "annotated")}
+    texts = with_component(data["/pairs/region"], "TextDocument:text")
+    assert len(meshes) == len(poses) == len(texts) == len(ids)
+    for i, oid in enumerate(ids):
+        obj = ObjectRecord.load(folder.path(oid, "object"))
+        region, attrs = read_file(folder.path(oid, "region"), "region")
+        assert meshes[i]["pair"] == texts[i]["pair"] == summary.steps[oid][0]
+        # one colour per face (3 unshared vertices each): face_prob on the fixed-range map
+        assert len(meshes[i]["Mesh3D:vertex_positions"]) == 3 * len(obj.faces)
+        want = np.repeat(rl.prob_colors(region["face_prob"]), 3, axis=0)
+        assert meshes[i]["Mesh3D:vertex_colors"] == packed(want)
+        np.testing.assert_allclose(poses[i]["Transform3D:translation"][0],
+                                   obj.world_from_object[:3, 3], atol=1e-6)
+        # the borders: of the thresholded faces (white) and of the annotation (orange)
+        for name, mask in (("predicted", region["predicted"]), ("annotated", obj.region_mask)):
+            strips = borders[name][i]["LineStrips3D:strips"]
+            assert len(strips) == len(rl.region_border(obj.vertices, obj.faces, mask))
+            assert (len(strips) > 0) == bool(np.asarray(mask).any())
+        md = texts[i]["TextDocument:text"][0]
+        assert f"threshold {float(attrs['threshold']):.2f}" in md
+        if region["predicted"].any():
+            assert f"**{int(region['predicted'].sum())} of {len(obj.faces)} faces**" in md
+            assert f"{float(attrs['share']):.1%} of the surface area" in md
+        else:
+            assert "no region predicted" in md
+        assert ("trained on this object" in md) == bool(attrs["trained_on_object"])
+    box, mug = (t["TextDocument:text"][0] for t in texts)
+    assert "not compared: the object is annotated as held anywhere" in box and "AUROC" not in box
+    mug_attrs = read_file(folder.path("builtin/mug-0", "region"), "region")[1]
+    assert f"AUROC {float(mug_attrs['auroc']):.3f}, IoU {float(mug_attrs['iou']):.3f}" in mug
+
+
+def test_object_text_says_anywhere_and_pairs_say_what_steered_the_hands(saved):
+    path, summary = saved
+    data = read_rrd(path)
+    box, mug = (t["TextDocument:text"][0]
+                for t in with_component(data["/pairs/object"], "TextDocument:text"))
+    assert "annotated as held anywhere" in box and "no faces kept free" in box
+    assert "drawn orange" not in box and "0 of" not in box
+    assert "faces (parts), drawn orange" in mug
+    # the synthetic hands.h5 predates region_source; the hands tab and each pair say so
+    hands = with_component(data["/pairs/hands"], "TextDocument:text")
+    assert len(hands) == len(OBJECTS)
+    assert all("steered by: **not recorded" in h["TextDocument:text"][0] for h in hands)
+    first = with_component(data["/pairs/current"], "TextDocument:text")[0]
+    assert "hands steered by: not recorded" in first["TextDocument:text"][0]
+
+
+def test_region_border_of_a_grid():
+    # a 4 x 4 grid of unit squares (two triangles each) in the plane z = 0, the region the
+    # middle 2 x 2 block: its border is 8 unit edges on the square [1, 3] x [1, 3]
+    xs, ys = np.meshgrid(np.arange(5.0), np.arange(5.0), indexing="ij")
+    vertices = np.stack([xs.ravel(), ys.ravel(), np.zeros(25)], axis=1)
+    faces, inside = [], []
+    for i in range(4):
+        for j in range(4):
+            a, b, c, d = 5 * i + j, 5 * (i + 1) + j, 5 * (i + 1) + j + 1, 5 * i + j + 1
+            faces += [(a, b, c), (a, c, d)]
+            inside += [1 <= i <= 2 and 1 <= j <= 2] * 2
+    faces, inside = np.array(faces), np.array(inside)
+    border = rl.region_border(vertices, faces, inside)
+    assert border.shape == (8, 2, 3)
+    np.testing.assert_allclose(np.linalg.norm(border[:, 1] - border[:, 0], axis=1), 1.0)
+    on_square = np.isin(border[..., 0], (1, 3)) | np.isin(border[..., 1], (1, 3))
+    assert on_square.all()
+    # a texture seam through the region (the vertices on x = 2 duplicated, the faces right of
+    # it using the copies) is no border
+    seam = np.flatnonzero(vertices[:, 0] == 2)
+    remap = np.arange(len(vertices))
+    remap[seam] = len(vertices) + np.arange(len(seam))
+    right = vertices[faces].mean(axis=1)[:, 0] > 2
+    split = faces.copy()
+    split[right] = remap[faces[right]]
+    seamed = rl.region_border(np.vstack([vertices, vertices[seam]]), split, inside)
+    assert seamed.shape == (8, 2, 3)
+    assert rl.region_border(vertices, faces, np.zeros(len(faces), bool)).shape == (0, 2, 3)
+    # the whole grid: its outer boundary, 16 edges
+    assert len(rl.region_border(vertices, faces, np.ones(len(faces), bool))) == 16
+
+
 def test_pair_filters_and_net_scores(run, tmp_path):
     folder = RunFolder(run)
     table = read_file(folder.path("builtin/mug-0", "labels"), "labels")[0]
@@ -275,13 +371,15 @@ def test_stage_stream_logs_files_as_written(run, tmp_path):
     folder = RunFolder(run)
     with RerunSink.from_option(f"save:{path}") as sink:
         for oid in sorted(OBJECTS):
-            for kind in ("object", "views", "robot", "hands", "labels", "completion"):
+            for kind in ("object", "views", "region", "robot", "hands", "labels", "completion"):
                 sink.log_run_file(folder, oid, kind)
         for step in range(5):
             sink.log_scalar("train/loss", 1.0 / (step + 1), step)
     data = read_rrd(path)
     meshes = with_component(data["/world/object"], "Mesh3D:vertex_positions")
     assert [m["object"] for m in meshes] == [0, 1]
+    regions = with_component(data["/world/region"], "Mesh3D:vertex_colors")
+    assert [m["object"] for m in regions] == [0, 1]
     # the second object starts with a flat clear of each entity the first one logged
     for entity in ("/world/grasps", "/world/grasps/robot/0", "/world/grasps/hand/0/approach"):
         clears = with_component(data[entity], "Clear:is_recursive")
@@ -291,6 +389,28 @@ def test_stage_stream_logs_files_as_written(run, tmp_path):
     loss = with_component(data["/metrics/train/loss"], "Scalars:scalars")
     assert [r["step"] for r in loss] == list(range(5))
     assert loss[-1]["Scalars:scalars"] == [pytest.approx(0.2)]
+
+
+def test_stream_region_without_its_object_and_hands_steered_by(run, tmp_path):
+    """A resumed pipeline streams region.h5 of an object it did not rebuild; the hands say
+    which region steered them."""
+    path = tmp_path / "region.rrd"
+    folder = RunFolder(run)
+    oid = "builtin/mug-0"
+    hands = read_file(folder.path(oid, "hands"), "hands")[0]
+    with RerunSink.from_option(f"save:{path}") as sink:
+        sink.log_run_file(folder, oid, "region")  # no object logged before
+        sink.log_hands(oid, hands, {"region_source": "predicted", "n_requested": 5})
+        sink.log_hands("builtin/box-0", hands, {"region_source": "anywhere"})
+    data = read_rrd(path)
+    (mesh,) = with_component(data["/world/region"], "Mesh3D:vertex_colors")
+    n_faces = len(ObjectRecord.load(folder.path(oid, "object")).faces)
+    assert len(mesh["Mesh3D:vertex_colors"]) == 3 * n_faces and mesh["object"] == 0
+    first, second = (t["TextDocument:text"][0]
+                     for t in with_component(data["/pairs/hands"], "TextDocument:text"))
+    assert f"### hands: {len(hands['vertices'])} of 5 requested" in first
+    assert "steered by: **the predicted region (region.h5)**" in first
+    assert "the object is annotated as held anywhere" in second
 
 
 def _free_port() -> int:
