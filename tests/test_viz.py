@@ -275,6 +275,21 @@ def test_object_text_says_anywhere_and_pairs_say_what_steered_the_hands(saved):
     assert "hands steered by: not recorded" in first["TextDocument:text"][0]
 
 
+def test_a_stale_region_is_left_out_of_the_view(run, tmp_path, caplog):
+    from cograsp.viz.view import ObjectScene
+
+    copy = tmp_path / "stale"
+    shutil.copytree(run, copy)
+    folder = RunFolder(copy)
+    # the box's region.h5 where the mug's should be: another face count (or another object)
+    shutil.copyfile(folder.path("builtin/box-0", "region"), folder.path("builtin/mug-0", "region"))
+    with caplog.at_level("WARNING", logger="cograsp.viz.view"):
+        scene = ObjectScene.load(copy, "builtin/mug-0")
+    assert scene.region is None and scene.record is not None
+    assert "region.h5" in caplog.text and "left out" in caplog.text
+    assert ObjectScene.load(copy, "builtin/box-0").region is not None
+
+
 def test_region_border_of_a_grid():
     # a 4 x 4 grid of unit squares (two triangles each) in the plane z = 0, the region the
     # middle 2 x 2 block: its border is 8 unit edges on the square [1, 3] x [1, 3]

@@ -5,10 +5,11 @@ the object mesh coloured by part with the annotated human grasp region highlight
 predicted region (region.h5, when the run has one) in its own 3-D tab, its partial views
 (depth images under OpenCV pinholes, per-view clouds), every robot grasp as ``PC^g`` coloured
 by its share of positive pairs, every hand mesh with its ``a_h`` arrow and the region that
-steered the hands, histograms of S_d and S_a and the label balance. Then each selected pair gets one step: the pair's gripper (collision
-meshes posed by forward kinematics at its opening) and hand in ``world/pair``, its scores,
-label, net score and annotator verdicts in ``pairs/current`` and ``pairs/scores``. The default
-blueprint lays this out so the user arranges nothing.
+steered the hands, histograms of S_d and S_a and the label balance. Then each selected pair
+gets one step: the pair's gripper (collision meshes posed by forward kinematics at its
+opening) and hand in ``world/pair``, its scores, label, net score and annotator verdicts in
+``pairs/current`` and ``pairs/scores``. The default blueprint lays this out so the user
+arranges nothing.
 """
 
 from __future__ import annotations
@@ -152,10 +153,11 @@ class ObjectScene:
         picks = {m: p for m, k in zip(rl.PICK_METHODS, ("picks", "picks_baseline"), strict=True)
                  if (p := optional(k)) is not None}
         region = optional("region")
-        if region is not None and record is not None and len(region[0]["face_prob"]) != len(record.faces):
-            log.warning("view: %s has %d face probabilities for %d render faces (stale?); left out",
-                        folder.path(object_id, "region"), len(region[0]["face_prob"]),
-                        len(record.faces))
+        n_prob = None if region is None else len(region[0]["face_prob"])
+        if record is not None and n_prob is not None and n_prob != len(record.faces):
+            # a region.h5 older than its object.h5: the faces no longer match
+            log.warning("view: %s has %d face probabilities for %d render faces; left out",
+                        folder.path(object_id, "region"), n_prob, len(record.faces))
             region = None
         return cls(object_id, record, opt("views"), opt("robot"), opt("hands"), opt("labels"),
                    optional("selection"), picks, region)
