@@ -4,6 +4,8 @@ on held-out procedural instances, the hand stage's region choice, and bad input.
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -161,3 +163,30 @@ def test_hands_region_choice(source, mask, choice, expected):
     # an empty prediction steers nothing
     if expected[0] == "predicted":
         assert hands_region(_Rec(source, mask), np.zeros(3, bool), choice) == (None, "none")
+
+
+def test_regions_evaluate_scores_unseen_ycb_objects_and_refuses_seen_ones(ycb_root, tmp_path):
+    from typer.testing import CliRunner
+
+    from cograsp.cli import app
+
+    res = CliRunner().invoke(app, ["regions", "evaluate", "--ycb", str(ycb_root), "--out", str(tmp_path / "r"),
+                                   "--objects", "032_knife,013_apple"])
+    assert res.exit_code == 0, res.output
+    doc = json.loads((tmp_path / "r" / "regions.json").read_text())
+    knife, apple = doc["objects"]["032_knife"], doc["objects"]["013_apple"]
+    assert knife["kind"] == "region" and 0 <= knife["iou"] <= 1 and 0 <= knife["auroc"] <= 1
+    assert apple["kind"] == "anywhere" and "auroc" not in apple
+    assert (tmp_path / "r" / "032_knife.png").stat().st_size > 10_000
+    assert "| 032_knife | handle |" in (tmp_path / "r" / "regions.md").read_text()
+    # a predictor that trained on the knife is refused for scoring it
+    from cograsp.datasets.regions import _load_scan, region_mask
+
+    v, f = _load_scan(ycb_root, "032_knife")
+    rng = np.random.default_rng(0)
+    train = [A.mesh_sample("ycb/032_knife", v, f, region_mask("032_knife", v, f), 256, rng)]
+    val = A.procedural_samples([50_000], 256, rng, families=["knife"])
+    A.train_region_net(train, val, tmp_path / "k.pt", A.RegionTrainSettings(epochs=1, batch=2, n_points=128, net=TINY))
+    res = CliRunner().invoke(app, ["regions", "evaluate", "--ycb", str(ycb_root), "--out", str(tmp_path / "s"),
+                                   "--objects", "032_knife", "--model", str(tmp_path / "k.pt")])
+    assert res.exit_code != 0 and "trained or validated on 032_knife" in res.output

@@ -442,6 +442,14 @@ def test_selection_hands_come_from_the_predicted_region(tiny_run, tmp_path):
     arrays, attrs = read_file(RunFolder(run).path(oid, "selection"), "selection")
     hands, _ = read_file(RunFolder(run).path(oid, "hands"), "hands")
     assert attrs["hands"] == "run (annotation region)" and arrays["pair_scores"].shape[1] == len(hands["vertices"])
+    # the hand stage itself can be steered to the prediction (what it does for unannotated objects)
+    res = invoke("--quiet", "hand-grasps", "--run", str(run), "--objects", oid, "--region", "predicted")
+    assert res.exit_code == 0, res.output
+    region, _ = read_file(RunFolder(run).path(oid, "region"), "region")
+    _, hands_attrs = read_file(RunFolder(run).path(oid, "hands"), "hands")
+    assert hands_attrs["region_source"] == ("predicted" if region["predicted"].any() else "none")
+    res = invoke("--quiet", "hand-grasps", "--run", str(run), "--objects", oid, "--region", "sideways")
+    assert res.exit_code != 0 and "sideways" in res.output
 
 
 def test_cross_validation_selects_each_object_with_the_net_that_never_saw_it(tiny_run, tmp_path):

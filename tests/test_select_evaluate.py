@@ -168,7 +168,7 @@ def test_table1_has_four_finite_methods_and_the_oracle_beats_random(tmp_path):
     ]
     md, js = write_table1(res, tmp_path)
     text = md.read_text()
-    assert all(f"| {METHOD_NAMES[m]} |" in text for m in here)
+    assert all(f"| {METHOD_NAMES[m]} " in text for m in here)
     assert METHOD_NAMES["cograsp_oracle_region"] not in text
     # the paper's rows beside ours, its S_a in the |a_g.a_h| column
     assert "| paper: CoGrasp (simulation, 92 objects, 4 hands per scene) | — | 0.675 ± 0.21 | 0.129 ± 0.05 | 0.037 ± 0.04 |" in text

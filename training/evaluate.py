@@ -8,9 +8,10 @@ Protocol (per held-out object, :class:`EvalObject`):
 
    * ``cograsp`` -- :func:`~cograsp.training.select.select_grasps`: the network's ĉ against
      the hands it is given (``select_hand_points``: the hands a deployment would predict for
-     the object; :func:`cograsp.training.stage.evaluate_run` synthesises them **without** the
-     object's annotated grasp region, which is ground truth for scoring only; when None, the
-     fresh hands themselves), aggregated over hands (``aggregate``);
+     the object; :func:`cograsp.training.stage.evaluate_run` synthesises them from the region
+     *predicted* from the object (``select.hands``), never from the annotated region, which is
+     ground truth for scoring only; when None, the fresh hands themselves), aggregated over
+     hands (``aggregate``);
    * ``cograsp_oracle_region`` -- the same with ``oracle_region_hand_points``: hands made
      from the annotated region (the run's hand stage). An upper bound, present only when
      given: it sees where the evaluation's people hold the object;
@@ -261,11 +262,18 @@ def _fmt(d: dict[str, float], digits: int = 4) -> str:
 
 
 METHOD_NAMES = {
-    "cograsp": "CoGrasp (selection hands without the annotated region)",
+    "cograsp": "CoGrasp",
     "cograsp_oracle_region": "CoGrasp, oracle region (upper bound: hands from the annotated region)",
     "robot_centric": "robot-centric (robot-only quality)",
     "random": "random",
     "oracle": "oracle (upper bound: labels of the evaluation hands)",
+}
+
+
+SELECT_HANDS_NAMES = {
+    "predicted": "selection hands from the region predicted from the object",
+    "none": "selection hands made with no region",
+    "run": "selection hands of the run: from the annotated region",
 }
 
 
@@ -307,7 +315,10 @@ def write_table1(result: dict[str, Any], out_dir: Path) -> tuple[Path, Path]:
         if m not in result["methods"]:
             continue
         r = result["methods"][m]
-        lines.append(f"| {METHOD_NAMES[m]} | {_fmt(r['S_a'])} | {_fmt(r['S_a_abs'])} | {_fmt(r['S_d'])} | "
+        name = METHOD_NAMES[m]
+        if m == "cograsp":
+            name += f" ({SELECT_HANDS_NAMES.get(s.get('select_hands', ''), 'selection hands as given')})"
+        lines.append(f"| {name} | {_fmt(r['S_a'])} | {_fmt(r['S_a_abs'])} | {_fmt(r['S_d'])} | "
                      f"{_fmt(r['S_n'])} | {_fmt(r['positive_fraction'], 3)} | {r['pairs']} |")  # fmt: skip
     for m, d in PAPER_TABLE1.items():
         lines.append(f"| paper: {m} ({PAPER_SETTING}) | — | {_paper_cell(d, 'S_a_abs')} | "

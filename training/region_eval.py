@@ -128,7 +128,7 @@ def plot_prediction(oid: str, vertices: np.ndarray, faces: np.ndarray, truth: np
     panels = [("annotated (red)", np.where(truth[:, None], [[0.85, 0.1, 0.1]], [[0.72, 0.72, 0.72]])),
               (f"predicted probability (region: ≥ {threshold:.2f})",
                colormaps["viridis"](np.asarray(face_prob))[:, :3])]
-    fig = Figure(figsize=(10, 4.5), dpi=80)
+    fig = Figure(figsize=(8, 3.6), dpi=60)
     fig.subplots_adjust(left=0, right=1, bottom=0, top=0.88, wspace=0)
     FigureCanvasAgg(fig)
     for k, (title, base) in enumerate(panels):

@@ -312,6 +312,7 @@ def evaluate_run(run: RunFolder, checkpoint: Path, cfg: Config, *, objects: list
         raise DataError("no test object could be evaluated (no robot grasps or no fresh hands)")
     result = evaluate_table1(records, nets, top=top, rng=rng_for(cfg.run.seed, "evaluate", "evaluate/random"),
                              aggregate=cfg.select.aggregate, quality_share=cfg.select.quality_share)
+    result["settings"]["select_hands"] = cfg.select.hands
     md, js = write_table1(result, run.reports)
     return md, js, result
 
