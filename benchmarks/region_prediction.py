@@ -14,7 +14,12 @@
    checked the same way; *both* (stable and leaves the portion free) of the two side by side
    (target: predicted within 10 points of the oracle region).
 
-    python benchmarks/region_prediction.py [--hands 8] [--objects 025_mug,032_knife] [--run runs/demo]
+4. **Cross-validation with YCB scans** (``--cv K``): K predictors, each trained on procedural
+   instances and the YCB scans of the other folds, every scan scored by the one that never saw
+   it (a row beside the shipped, procedural-only predictor; not shipped, so that YCB runs can
+   be scored with a predictor that saw none of them).
+
+    python benchmarks/region_prediction.py [--hands 8] [--objects 025_mug,032_knife] [--run runs/demo] [--cv 2]
 """
 
 from __future__ import annotations
@@ -40,6 +45,52 @@ def regions_table(model: str | None, pictures: Path | None) -> dict:
     md, _, result = evaluate_regions(YCB, out, model=model, pictures=pictures is not None)
     print(md.read_text())
     return result
+
+
+def cross_validated(k: int, per_family: int, epochs: int, repeat: int, out: Path) -> dict:
+    """K-fold cross-validation over the YCB objects with a holding part: fold f's predictor
+    trains on the procedural instances and the YCB objects of the other folds (each repeated
+    ``repeat`` times per epoch, as augmented copies, so a few scans are not drowned by
+    ``per_family`` x 10 instances); every YCB object is scored by the predictor that never
+    saw it."""
+    from cograsp.datasets import regions
+    from cograsp.training.affordance import (
+        TRAIN_SEED_START,
+        VAL_SEED_START,
+        RegionTrainSettings,
+        mesh_sample,
+        procedural_samples,
+        train_region_net,
+    )
+    from cograsp.training.region_eval import evaluate_regions
+
+    ids = [i for i in regions.annotated_ids() if (YCB / i).is_dir()]
+    order = np.random.default_rng(0).permutation(len(ids))
+    folds = [sorted(ids[j] for j in order[f::k]) for f in range(k)]
+    rng = np.random.default_rng(0)
+    base = procedural_samples(range(TRAIN_SEED_START, TRAIN_SEED_START + per_family), 2048, rng)
+    val = procedural_samples(range(VAL_SEED_START, VAL_SEED_START + 6), 2048, rng)
+    scans = {}
+    for oid in ids:
+        v, f = regions._load_scan(YCB, oid)
+        scans[oid] = mesh_sample(f"ycb/{oid}", v, f, regions.region_mask(oid, v, f), 2048, rng)
+    rows = {}
+    for fold, test in enumerate(folds):
+        train = base + [scans[o] for o in ids if o not in test] * repeat
+        t = time.perf_counter()
+        train_region_net(train, val, out / f"fold{fold}.pt", RegionTrainSettings(epochs=epochs))
+        print(f"fold {fold}: trained in {(time.perf_counter() - t) / 60:.1f} min; test objects {', '.join(test)}",
+              flush=True)
+        _, _, res = evaluate_regions(YCB, out / f"fold{fold}", model=str(out / f"fold{fold}.pt"), ids=test,
+                                     pictures=False)
+        rows.update(res["objects"])
+    print(f"\n{k}-fold cross-validation over the YCB objects (procedural + the other folds' scans x {repeat}):")
+    print("| object | AUROC | IoU |\n|---|---:|---:|")
+    for oid in ids:
+        print(f"| {oid} | {rows[oid]['auroc']:.3f} | {rows[oid]['iou']:.3f} |")
+    mean = {key: float(np.mean([rows[o][key] for o in ids])) for key in ("auroc", "iou")}
+    print(f"| mean of {len(ids)} | {mean['auroc']:.3f} | {mean['iou']:.3f} |")
+    return {"folds": folds, "objects": rows, "mean": mean}
 
 
 def hands_table(ids: list[str], n_hands: int, model: str | None) -> dict:
@@ -121,6 +172,10 @@ def main() -> None:
     ap.add_argument("--pictures", type=Path, default=None, help="write predicted-vs-annotated PNGs here")
     ap.add_argument("--run", type=Path, default=None, help="a finished pipeline run for the Table 2 rows")
     ap.add_argument("--json", type=Path, default=None, help="write every number here")
+    ap.add_argument("--cv", type=int, default=0, help="K-fold cross-validation with YCB scans in training (0: off)")
+    ap.add_argument("--cv-per-family", type=int, default=100, help="procedural instances per family per fold")
+    ap.add_argument("--cv-epochs", type=int, default=12)
+    ap.add_argument("--cv-repeat", type=int, default=10, help="copies of each training scan per epoch")
     args = ap.parse_args()
     from cograsp.datasets import regions
 
@@ -129,6 +184,9 @@ def main() -> None:
         i for i in regions.annotated_ids() if (YCB / i).is_dir()]
     if args.hands > 0:
         result["hands"] = hands_table(ids, args.hands, args.model)
+    if args.cv:
+        result["cv"] = cross_validated(args.cv, args.cv_per_family, args.cv_epochs, args.cv_repeat,
+                                       Path(tempfile.mkdtemp()))
     if args.run is not None:
         result["table2"] = table2(args.run)
     if args.json:

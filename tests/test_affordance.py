@@ -178,7 +178,7 @@ def test_regions_evaluate_scores_unseen_ycb_objects_and_refuses_seen_ones(ycb_ro
     assert knife["kind"] == "region" and 0 <= knife["iou"] <= 1 and 0 <= knife["auroc"] <= 1
     assert apple["kind"] == "anywhere" and "auroc" not in apple
     assert (tmp_path / "r" / "032_knife.png").stat().st_size > 10_000
-    assert "| 032_knife | handle |" in (tmp_path / "r" / "regions.md").read_text()
+    assert "| 032_knife | handle | knife |" in (tmp_path / "r" / "regions.md").read_text()
     # a predictor that trained on the knife is refused for scoring it
     from cograsp.datasets.regions import _load_scan, region_mask
 

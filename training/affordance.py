@@ -336,7 +336,7 @@ def _weighted_auroc(score: np.ndarray, labels: np.ndarray, w: np.ndarray) -> flo
         wp, wn = w[a:b][y[a:b]].sum(), w[a:b][~y[a:b]].sum()
         total += wp * (neg_below + 0.5 * wn)
         neg_below += wn
-    return float(total / (w[y].sum() * w[~y].sum()))
+    return float(min(1.0, total / (w[y].sum() * w[~y].sum())))  # rounding can pass 1 by 1e-16
 
 
 # -- training ----------------------------------------------------------------------------------

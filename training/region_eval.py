@@ -23,6 +23,14 @@ __all__ = ["evaluate_regions", "plot_prediction"]
 
 N_POINTS = 1024  # cloud size given to the predictor (the completion stage's default PC^c)
 TARGET_AUROC, TARGET_IOU = 0.85, 0.5  # issue 16's targets on test objects with a holding part
+# The built-in family each mirror object is a kind of (docs/procedural.md cites these scans as
+# the families' references); None: no family with a holding part covers it (the procedural
+# can and bowl are "anywhere", there is no clamp family). For reading the table only.
+YCB_FAMILY = {
+    "011_banana": "banana", "021_bleach_cleanser": "bottle", "025_mug": "mug", "030_fork": "fork",
+    "031_spoon": "spoon", "032_knife": "knife", "035_power_drill": "drill", "037_scissors": "scissors",
+    "043_phillips_screwdriver": "screwdriver",
+}
 
 
 def _areas(v: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -69,11 +77,23 @@ def evaluate_regions(ycb_root: Path, out_dir: Path, *, model: str | None = None,
         rows[oid] = row
         if pictures:
             plot_prediction(oid, v, f, truth, pred["face_prob"], pred["threshold"], out_dir / f"{oid}.png")
-    scored = [r for r in rows.values() if r.get("kind") == "region" and "auroc" in r]
+    trained_families = {o.split("/")[1].rsplit("-", 1)[0] for o in m.train_objects if o.startswith("builtin/")}
+    for oid, row in rows.items():
+        row["family"] = YCB_FAMILY.get(oid) if YCB_FAMILY.get(oid) in trained_families else None
+    scored = {k: r for k, r in rows.items() if r.get("kind") == "region" and "auroc" in r}
+
+    def mean(key: str, keep=lambda r: True) -> float:
+        vals = [r[key] for r in scored.values() if keep(r)]
+        return float(np.mean(vals)) if vals else float("nan")
+
     summary = {
         "model": str(m.path), "threshold": m.threshold, "n_region_objects": len(scored),
-        "mean_auroc": float(np.mean([r["auroc"] for r in scored])) if scored else float("nan"),
-        "mean_iou": float(np.mean([r["iou"] for r in scored])) if scored else float("nan"),
+        "mean_auroc": mean("auroc"), "mean_iou": mean("iou"),
+        "n_covered": sum(r["family"] is not None for r in scored.values()),
+        "covered_auroc": mean("auroc", lambda r: r["family"] is not None),
+        "covered_iou": mean("iou", lambda r: r["family"] is not None),
+        "uncovered_auroc": mean("auroc", lambda r: r["family"] is None),
+        "uncovered_iou": mean("iou", lambda r: r["family"] is None),
         "max_seconds": float(max((r.get("seconds", 0.0) for r in rows.values()), default=0.0)),
     }
     result = {"objects": rows, "summary": summary}
@@ -88,19 +108,23 @@ def _markdown(result: dict[str, Any]) -> str:
     s = result["summary"]
     lines = [f"Human-grasp region prediction on YCB scans ({s['model']}, threshold {s['threshold']:.2f}); "
              "area-weighted per face; none of these objects was trained or validated on.", "",
-             "| object | annotation | AUROC | IoU | predicted share | annotated share | ms |",
-             "|---|---|---:|---:|---:|---:|---:|"]
+             "| object | annotation | trained family of its kind | AUROC | IoU | predicted share | annotated share | ms |",
+             "|---|---|---|---:|---:|---:|---:|---:|"]
     for oid, r in result["objects"].items():
         if "error" in r:
-            lines.append(f"| {oid} | {r['kind']} | error: {r['error']} | | | | |")
+            lines.append(f"| {oid} | {r['kind']} | error: {r['error']} | | | | | |")
             continue
+        fam = r.get("family") or "none"
         if r["kind"] == "region":
-            lines.append(f"| {oid} | {r['part']} | {r['auroc']:.3f} | {r['iou']:.3f} | "
+            lines.append(f"| {oid} | {r['part']} | {fam} | {r['auroc']:.3f} | {r['iou']:.3f} | "
                          f"{r['predicted_share']:.3f} | {r['true_share']:.3f} | {1e3 * r['seconds']:.0f} |")
         else:
-            lines.append(f"| {oid} | anywhere | – | – | {r['predicted_share']:.3f} | – | {1e3 * r['seconds']:.0f} |")
-    lines += ["", f"Mean over the {s['n_region_objects']} objects with a holding part: AUROC "
-              f"{s['mean_auroc']:.3f} (target ≥ {TARGET_AUROC}), IoU {s['mean_iou']:.3f} (target ≥ {TARGET_IOU})."]
+            lines.append(f"| {oid} | anywhere | – | – | – | {r['predicted_share']:.3f} | – | {1e3 * r['seconds']:.0f} |")
+    n_cov, n = s.get("n_covered", 0), s["n_region_objects"]
+    lines += ["", f"Mean over the {n} objects with a holding part: AUROC {s['mean_auroc']:.3f} (target ≥ "
+              f"{TARGET_AUROC}), IoU {s['mean_iou']:.3f} (target ≥ {TARGET_IOU}). The {n_cov} whose kind a "
+              f"training family covers: AUROC {s['covered_auroc']:.3f}, IoU {s['covered_iou']:.3f}; the "
+              f"{n - n_cov} others: AUROC {s['uncovered_auroc']:.3f}, IoU {s['uncovered_iou']:.3f}."]
     return "\n".join(lines) + "\n"
 
 
