@@ -1,4 +1,6 @@
-"""Stage glue for robot grasps (``robot.h5``); the sampler is :mod:`cograsp.datagen.robot_grasps`."""
+"""Stage glue for robot grasps (``robot.h5``), the predicted human grasp region (``region.h5``)
+and hand grasps (``hands.h5``); the samplers are :mod:`cograsp.datagen.robot_grasps`,
+:mod:`cograsp.training.affordance` and :mod:`cograsp.datagen.hand_grasps`."""
 
 from __future__ import annotations
 
@@ -164,6 +166,8 @@ def hands_stage(ctx: UnitContext) -> Product:
     predicted, _ = ctx.read("region")
     region, region_source = hands_region(rec, predicted["predicted"].astype(bool), cfg.region)
     hands = hand_grasps_for(rec, cfg, cfg.num, ctx.rng(), region_mask=region, model=model)
+    if region is not None and not hands.region_used:  # hands.prior off: no region steered them
+        region_source = "none"
     arrays = {
         "pose": hands.pose, "betas": hands.betas, "global_orient": hands.global_orient,
         "transl": hands.transl, "vertices": hands.vertices, "keypoints": hands.keypoints,
