@@ -37,6 +37,7 @@ def _copy_object(src_root, ycb_id, dest_root, new_id=None, transform=None, scale
     return out / "textured.obj"
 
 
+@pytest.mark.slow  # 45 s; the default run imports 4 of them (conftest) and checks every region kind
 def test_all_24_mirror_objects_import(ycb_root, tmp_path):
     res = invoke("--quiet", "objects", "import", "ycb", "--from", str(ycb_root),
                  "--catalog", str(tmp_path / "cat"), "--workers", "2")

@@ -171,6 +171,7 @@ def test_run_stages_records_the_dead_worker_and_keeps_the_rest(tmp_path):
 # -- a full disk -------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # 62 s; the default run keeps the corrupt-input and dead-worker faults
 @pytest.mark.timeout(600)
 def test_disk_full_on_one_object_is_reported_and_a_rerun_completes(tmp_path_factory, tmp_path):
     reference = reference_run(tmp_path_factory)

@@ -400,12 +400,16 @@ def test_ctrl_c_in_the_pipeline_says_what_was_kept_and_how_to_resume(tmp_path):
 
     run = tmp_path / "run"
     cmd = [_cograsp_exe(), "pipeline", "--preset", "tiny", "--out", str(run)]
-    # in its own session, so the Ctrl-C goes to its whole process group, as from a terminal
+    # in its own session, so the Ctrl-C goes to its whole process group, as from a terminal,
+    # with SIGINT at its default whatever the test session inherited (Python keeps an
+    # inherited "ignore")
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
-        _wait_for(lambda: len(RunFolder(run).files) >= 1 or proc.poll() is not None, 600,
-                  "the first finished file")
+        # mid-run in a pooled stage (the command waits on its workers): the first views.h5
+        _wait_for(lambda: any(k.endswith("views.h5") for k in RunFolder(run).files)
+                  or proc.poll() is not None, 600, "the first finished views.h5")
         os.killpg(proc.pid, signal.SIGINT)
         stdout, stderr = proc.communicate(timeout=300)
     finally:

@@ -122,6 +122,7 @@ def test_fail_fast_cancels_what_is_left(ray_node):
     assert ray.available_resources().get("CPU", 0) == 2
 
 
+@pytest.mark.slow  # 21 s; the default run checks the Ray pipeline on a local node
 @pytest.mark.timeout(300)
 def test_pipeline_connects_to_a_cluster_by_address_and_leaves_it_running(
     ray_node, tmp_path_factory, tmp_path
