@@ -83,8 +83,8 @@ def region_stage(ctx: UnitContext) -> Product:
     """The predicted human grasp region of one object (``region.h5``), from its completed cloud
     alone (:mod:`cograsp.training.affordance`); beside it, for reading only, how it compares
     with the object's annotation where there is one."""
-    import numpy as np
 
+    from cograsp.datasets.regions import face_areas
     from cograsp.store import sha256_file
     from cograsp.training.affordance import load_region_model, predict_region, region_metrics
 
@@ -99,9 +99,8 @@ def region_stage(ctx: UnitContext) -> Product:
              "trained_on_object": rec.object_id in model.train_objects + model.val_objects,
              "auroc": float("nan"), "iou": float("nan")}
     if rec.region_source in ANNOTATED_SOURCES and rec.region_mask.any():
-        tri = rec.vertices[rec.faces]
-        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-        m = region_metrics(pred["face_prob"], rec.region_mask, pred["threshold"], weights=area)
+        m = region_metrics(pred["face_prob"], rec.region_mask, pred["threshold"],
+                           weights=face_areas(rec.vertices, rec.faces))
         attrs.update({"auroc": m["auroc"], "iou": m["iou"]})
     arrays = {"point_prob": pred["point_prob"].astype(np.float32),
               "face_prob": pred["face_prob"].astype(np.float32), "predicted": pred["mask"]}

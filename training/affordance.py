@@ -553,8 +553,9 @@ def predict_region(model: RegionModel, points: np.ndarray, normals: np.ndarray, 
         raise ConfigError(f"region threshold must be in (0, 1), got {thr}")
     point_prob = predict_points(model.net, points, normals, n_points=model.n_points, rng=rng)
     face_prob = face_probabilities(points, point_prob, vertices, faces)
-    tri = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    from cograsp.datasets.regions import face_areas
+
+    area = face_areas(vertices, faces)
     mask = face_prob >= thr
     share = float(area[mask].sum() / max(area.sum(), 1e-30))
     if share < MIN_REGION_SHARE:

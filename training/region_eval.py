@@ -33,11 +33,6 @@ YCB_FAMILY = {
 }
 
 
-def _areas(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    tri = v[f]
-    return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-
-
 def evaluate_regions(ycb_root: Path, out_dir: Path, *, model: str | None = None,
                      ids: list[str] | None = None, pictures: bool = True,
                      seed: int = 0) -> tuple[Path, Path, dict[str, Any]]:
@@ -69,7 +64,7 @@ def evaluate_regions(ycb_root: Path, out_dir: Path, *, model: str | None = None,
         pts, nrm, _ = sample_surface(v, f, N_POINTS, rng)
         pred = predict_region(m, pts, nrm, v, f, rng=rng)
         truth = regions.region_mask(oid, v, f)
-        area = _areas(v, f)
+        area = regions.face_areas(v, f)
         row: dict[str, Any] = {"kind": kind, "part": (regions.region_info(oid) or {}).get("part", ""),
                                "seconds": pred["seconds"], "predicted_share": pred["share"]}
         if kind == "region":
