@@ -1,7 +1,7 @@
 """The built-in procedural object set: everyday objects for robot/human co-grasping.
 
-Thirteen families (mug, hammer, screwdriver, knife, scissors, spoon, fork, bowl, can, box,
-bottle, banana, drill), each a few solid primitives (revolved profiles, extrusions, swept
+Fourteen families (mug, hammer, screwdriver, knife, scissors, spoon, fork, bowl, can, box,
+bottle, banana, drill, clamp), each a few solid primitives (revolved profiles, extrusions, swept
 tubes, hulls) unioned with ``manifold3d`` into one watertight volume. Every face carries a
 part label (``"handle"``, ``"blade"``, ...) that survives the booleans: each part is marked
 as a manifold3d *original* before the union, and the union's triangle runs name the original
@@ -21,6 +21,8 @@ Frames (all z up, the object in a nominal resting pose on a table at z = 0):
   runs along y (face +y, claw -y); the knife's spine is at +y, its edge at -y; the spoon's
   bowl opens to +z.
 - scissors: lying flat, the pivot at x = y = 0, blades towards +x, rings towards -x.
+- clamp: lying flat, the pivot at x = y = 0, the closed jaws towards +x, the two handle arms
+  towards -x, opening in the xy plane.
 - banana: lying on its side, the centre line an arc in the xy plane whose midpoint is at
   x = y = 0, bending towards +y; the stem at the -x end.
 """
@@ -73,7 +75,8 @@ class FamilySpec:
         region_parts: parts where a person holds the object (the human grasp region); empty
             means the person may hold it anywhere.
         params: parameter name -> (low, high), inclusive range; metres for lengths, radians
-            for angles, 1 for the one dimensionless shape exponent (bowl ``flare``).
+            for angles, 1 for the dimensionless ones (bowl ``flare``, clamp ``throat`` and
+            ``handle_skew``).
     """
 
     name: str
@@ -712,6 +715,43 @@ def _build_drill(p: dict[str, float]) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return asm.finish()
 
 
+def _build_clamp(p: dict[str, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    lj, wj, hj, wt = p["jaw_length"], p["jaw_width"], p["jaw_height"], p["tip_width"]
+    lh, spread = p["handle_length"], p["handle_spread"]
+    asm = _Assembly("clamp")
+    # jaws, closed: a wedge from a broad body behind the pivot (x = 0) to the pad tips at
+    # x = jaw_length, hollowed by the throat between the two jaws (a slot through z)
+    back = -0.25 * lj
+    sec_back = _stadium_section(wj, hj)
+    sec_mid = _stadium_section(0.92 * wj, 0.95 * hj)
+    sec_tip = _stadium_section(wt, p["tip_height"])
+    sections = [
+        np.stack([np.full(len(sec), x), sec[:, 0], sec[:, 1]], 1)
+        for x, sec in ((back, 0.8 * sec_back), (back + 0.1 * lj, sec_back),
+                       (0.3 * lj, sec_mid), (lj, sec_tip))
+    ]
+    asm.add("jaws", m3d.Manifold.hull_points(np.vstack(sections)))
+    throat = m3d.CrossSection.circle(1.0, 32).scale((0.22 * lj, p["throat"] * wj / 2.0))
+    asm.cut("jaws", _extrude_xy(throat.translate((0.32 * lj, 0.0)), -hj, hj))
+    # two handle arms from inside the body, diverging by handle_spread, bowed outwards;
+    # an oval bar (handle_width in the plane, handle_thickness along z), thinning at the butt
+    s = np.linspace(0.0, 1.0, 16)
+    start = 0.05 * lj
+    for side in (1.0, -1.0):
+        # pointing backwards (-x), opened by +-spread/2 and turned by the skew (skew 1: one
+        # arm in line with the jaws, as on many spring clamps)
+        angle = math.pi + (p["handle_skew"] - side) * spread / 2.0
+        direction = np.array([math.cos(angle), math.sin(angle), 0.0])
+        outward = np.array([-direction[1], direction[0], 0.0]) * -side
+        length = lh + start
+        path = (np.array([start, 0.0, 0.0])[None, :] + (s * length)[:, None] * direction
+                + (p["handle_bow"] * np.sin(math.pi * s))[:, None] * outward)
+        profile = np.interp(s, [0.0, 0.85, 1.0], [1.0, 0.95, 0.75])
+        semi = np.stack([profile * p["handle_width"] / 2, profile * p["handle_thickness"] / 2], 1)
+        asm.add("handles", _sweep(path, semi, (0.0, 0.0, 1.0), closed=False, segments=20))
+    return asm.finish()
+
+
 # --------------------------------------------------------------------------------------
 # The family table: parts, regions and parameter ranges (sources in docs/procedural.md).
 # --------------------------------------------------------------------------------------
@@ -914,6 +954,26 @@ FAMILIES: dict[str, FamilySpec] = {
                 "battery_height": (0.03, 0.05),
             },
         ),
+        FamilySpec(
+            "clamp",
+            "tools",
+            ("jaws", "handles"),
+            ("handles",),
+            {
+                "jaw_length": (0.035, 0.1),  # pivot to the pad tips
+                "jaw_width": (0.028, 0.065),  # across the closed jaws at the pivot (y)
+                "jaw_height": (0.015, 0.036),  # thickness of the jaw body (z)
+                "tip_width": (0.008, 0.02),  # across the pads
+                "tip_height": (0.008, 0.02),
+                "throat": (0.3, 0.6),  # width of the slot between the jaws, share of jaw_width
+                "handle_length": (0.04, 0.11),  # pivot to the butt of an arm
+                "handle_spread": (0.35, 0.9),  # rad between the two arms
+                "handle_skew": (0.0, 1.0),  # 1, turn of both arms, share of half the spread
+                "handle_bow": (0.0, 0.006),  # outward bow of an arm's centre line
+                "handle_width": (0.008, 0.016),  # in the clamp's plane
+                "handle_thickness": (0.006, 0.014),  # along z
+            },
+        ),
     )
 }
 
@@ -931,6 +991,7 @@ _BUILDERS: dict[str, Callable[[dict[str, float]], tuple[np.ndarray, np.ndarray, 
     "bottle": _build_bottle,
     "banana": _build_banana,
     "drill": _build_drill,
+    "clamp": _build_clamp,
 }
 
 

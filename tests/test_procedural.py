@@ -29,6 +29,7 @@ REQUIRED = {
     "bottle",
     "banana",
     "drill",
+    "clamp",
 }
 
 
@@ -56,7 +57,7 @@ def test_families_and_specs_are_consistent():
             assert lo < hi, (name, pname)
     tools = {n for n, s in P.FAMILIES.items() if s.category == "tools"}
     sharp = {n for n, s in P.FAMILIES.items() if s.category == "sharp objects"}
-    assert {"hammer", "screwdriver", "drill"} <= tools
+    assert {"hammer", "screwdriver", "drill", "clamp"} <= tools
     assert {"knife", "scissors", "fork"} <= sharp
     assert P.FAMILIES["banana"].category == "miscellaneous"
     assert P.FAMILIES["drill"].parts == ("body", "handle", "chuck", "battery")
@@ -175,6 +176,17 @@ def test_part_labels_follow_the_geometry(meshes):
         assert np.hypot(chuck[:, 1], chuck[:, 2] - chuck[:, 2].mean()).max() <= (
             p["chuck_radius"] + 1e-6
         )
+    for mesh in meshes["clamp"]:
+        p = mesh.params
+        arms = mesh.vertices[np.unique(mesh.faces[mesh.part_mask("handles")])]
+        jaws = mesh.vertices[np.unique(mesh.faces[mesh.part_mask("jaws")])]
+        # the arms stand out behind the jaw body, the jaws reach forward to the pad tips
+        assert arms[:, 0].max() <= 0.05 * p["jaw_length"] + 1e-6
+        assert arms[:, 0].min() < jaws[:, 0].min()
+        assert jaws[:, 0].max() == pytest.approx(p["jaw_length"], abs=1e-6)
+        # two arms: on both sides of the jaw axis unless the skew puts one in line with it
+        if p["handle_skew"] < 0.8:
+            assert arms[:, 1].min() < -p["handle_width"] / 2 < p["handle_width"] / 2 < arms[:, 1].max()
 
 
 def test_generate_is_deterministic_and_uses_the_documented_seeding():
