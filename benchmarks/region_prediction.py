@@ -55,11 +55,9 @@ def cross_validated(k: int, per_family: int, epochs: int, repeat: int, out: Path
     saw it."""
     from cograsp.datasets import regions
     from cograsp.training.affordance import (
-        TRAIN_SEED_START,
-        VAL_SEED_START,
         RegionTrainSettings,
         mesh_sample,
-        procedural_samples,
+        procedural_train_val,
         train_region_net,
     )
     from cograsp.training.region_eval import evaluate_regions
@@ -68,8 +66,7 @@ def cross_validated(k: int, per_family: int, epochs: int, repeat: int, out: Path
     order = np.random.default_rng(0).permutation(len(ids))
     folds = [sorted(ids[j] for j in order[f::k]) for f in range(k)]
     rng = np.random.default_rng(0)
-    base = procedural_samples(range(TRAIN_SEED_START, TRAIN_SEED_START + per_family), 2048, rng)
-    val = procedural_samples(range(VAL_SEED_START, VAL_SEED_START + 6), 2048, rng)
+    base, val = procedural_train_val(per_family, 6, rng)
     scans = {}
     for oid in ids:
         v, f = regions._load_scan(YCB, oid)

@@ -351,20 +351,17 @@ def regions_train(
     import numpy as np
 
     from cograsp.training.affordance import (
-        TRAIN_SEED_START,
-        VAL_SEED_START,
         RegionTrainSettings,
         mesh_sample,
-        procedural_samples,
+        procedural_train_val,
         train_region_net,
     )
 
     rng = np.random.default_rng(seed or 0)
     with _progress() as bar:
         task = bar.add_task("sampling training clouds", total=None)
-        train = procedural_samples(range(TRAIN_SEED_START, TRAIN_SEED_START + per_family), 2048, rng,
-                                   progress=lambda i, n: bar.update(task, completed=i, total=n))
-        val = procedural_samples(range(VAL_SEED_START, VAL_SEED_START + val_per_family), 2048, rng)
+        train, val = procedural_train_val(per_family, val_per_family, rng,
+                                          progress=lambda i, n: bar.update(task, completed=i, total=n))
     if ycb_objects:
         from cograsp.datasets.regions import _load_scan, region_mask
 

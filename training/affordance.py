@@ -77,6 +77,7 @@ __all__ = [
     "predict_points",
     "predict_region",
     "procedural_samples",
+    "procedural_train_val",
     "region_metrics",
     "sample_surface",
     "shipped_model_path",
@@ -279,6 +280,18 @@ def procedural_samples(seeds: Sequence[int], n_points: int, rng: np.random.Gener
             if progress is not None:
                 progress(len(out), total)
     return out
+
+
+def procedural_train_val(per_family: int, val_per_family: int, rng: np.random.Generator, n_points: int = 2048,
+                         progress: Callable[[int, int], None] | None = None,
+                         ) -> tuple[list[RegionSample], list[RegionSample]]:
+    """The predictor's procedural training and validation clouds: ``per_family`` instances of
+    every region family from seed ``TRAIN_SEED_START``, ``val_per_family`` from
+    ``VAL_SEED_START`` (disjoint by construction; the embedded default set, seed 0, in neither)."""
+    train = procedural_samples(range(TRAIN_SEED_START, TRAIN_SEED_START + per_family), n_points, rng,
+                               progress=progress)
+    val = procedural_samples(range(VAL_SEED_START, VAL_SEED_START + val_per_family), n_points, rng)
+    return train, val
 
 
 def mesh_sample(object_id: str, vertices: np.ndarray, faces: np.ndarray, face_mask: np.ndarray,
