@@ -120,6 +120,9 @@ class HandsConfig:
     batch: int = opt(64, "hands optimised together (several rounds until n are accepted)", low=1, high=4096)
     rounds: int = opt(4, "optimisation rounds before reporting a shortfall", low=1, high=100)
     n_points: int = opt(256, "points in the hand cloud PC^h (a fixed subset of the hand vertices)", low=16, high=100_000)
+    hold_test: bool = opt(False, "PyBullet hold test of every delivered hand (hands.h5 held): the hand fixed, gravity "
+                                 "along +-x, +-y, +-z for 1 s each; held if the object's centre stays within 2 cm")
+    keep_held: bool = opt(False, "keep only the hands that pass the hold test (runs it; fewer than num is a shortfall)")
 
 
 @dataclass(frozen=True)

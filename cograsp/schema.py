@@ -11,7 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 SCHEMA_MAJOR = 1
-SCHEMA_MINOR = 2  # 1.1: hands.h5 object_in_hand_mm (two-way penetration); 1.2: region.h5
+SCHEMA_MINOR = 3  # 1.1: hands.h5 object_in_hand_mm (two-way penetration); 1.2: region.h5;
+# 1.3: hands.h5 held (hold test)
 SCHEMA = f"cograsp/{SCHEMA_MAJOR}.{SCHEMA_MINOR}"
 
 # Root attributes every file carries (DESIGN.md "Data").
@@ -191,6 +192,10 @@ HANDS = FileKind(
         Dataset("contact_vertices", "i8", ("N",), "hand vertices within the contact distance of the surface"),
         Dataset("region_vertices", "i8", ("N",), "hand vertices within 5 mm of the human grasp region"),
         Dataset("energy", "f4", ("N",), "final optimisation energy"),
+        Dataset("held", "b1", ("N",), "passed the PyBullet hold test (hands.hold_test; docs/hand_grasps.md): "
+                "the object's centre stayed within 2 cm under gravity along +-x, +-y, +-z for 1 s each; "
+                "written with attributes hold_rate, n_tested, n_held, hold_params; since cograsp/1.3",
+                optional=True),
     ),
     attrs={"hand_model": "open asset id or 'mano' (user file)", "prior": "human-preference prior on/off",
            "region_used": "whether a human grasp region steered the hands",

@@ -183,7 +183,40 @@ def hands_stage(ctx: UnitContext) -> Product:
              "n_requested": int(hands.n_requested),
              "n_accepted": int(hands.n_accepted), "outcome": hands.outcome,
              "message": hands.message, "params": json.dumps(hands.params, default=float)}
-    return Product(arrays, attrs, {"timings": hands.stats})
+    stats = {"timings": hands.stats}
+    if cfg.hold_test or cfg.keep_held:
+        arrays, hold_attrs, stats["hold_s"] = hold_hands(rec, model, arrays, cfg.keep_held)
+        attrs.update(hold_attrs)
+        if cfg.keep_held:
+            n = int(hold_attrs["n_held"])
+            attrs["n_accepted"] = n
+            attrs["outcome"] = "ok" if n >= cfg.num else "shortfall"
+            attrs["message"] = (f"{hands.message}; {n} of {hold_attrs['n_tested']} passed the hold "
+                                "test (hands.keep_held: only those kept)")
+    return Product(arrays, attrs, stats)
+
+
+# the hands.h5 datasets with one row per hand (filtered together by hands.keep_held)
+PER_HAND = ("pose", "betas", "global_orient", "transl", "vertices", "keypoints", "approach",
+            "penetration_mm", "object_in_hand_mm", "contact_vertices", "region_vertices", "energy",
+            "held")
+
+
+def hold_hands(rec: ObjectRecord, model, arrays: dict, keep_held: bool):
+    """The hold test (:func:`cograsp.datagen.hand_hold.hold_test`) of the hands in ``arrays``
+    (hands.h5 datasets) around object ``rec``: returns the arrays with ``held`` added (only the
+    held rows when ``keep_held``), the hold attributes (hold_rate and counts over the hands
+    tested, the test's settings as JSON) and the test's seconds."""
+    from cograsp.datagen.hand_hold import hand_bones, hold_test
+    from cograsp.datagen.physics import SimObject
+
+    hold = hold_test(SimObject.from_record(rec), arrays["vertices"], hand_bones(model))
+    arrays = {**arrays, "held": hold.held.astype(bool)}
+    if keep_held:
+        arrays = {k: (v[hold.held] if k in PER_HAND else v) for k, v in arrays.items()}
+    attrs = {"hold_rate": hold.rate, "n_tested": int(len(hold.held)),
+             "n_held": int(hold.held.sum()), "hold_params": json.dumps(hold.params, default=float)}
+    return arrays, attrs, hold.seconds
 
 
 register(Stage(name="human-region", kind="region", sections=("region",), reads=("object", "completion"),

@@ -517,3 +517,25 @@ def test_check_writes_candidates_and_table2_reports_the_named_objects(tiny_run, 
     assert "| oracle (best P of K" in text and "both: stable and leaves it free" in text
     res = invoke("evaluate", "picks", "--run", str(run), "--objects", "builtin/mug-0,builtin/hammer-0")
     assert res.exit_code == 1 and "no picks.h5 for builtin/hammer-0" in res.output, res.output
+
+
+def test_hand_stage_hold_test_keeps_only_held_hands(tiny_run, tmp_path):
+    """hands.keep_held runs the PyBullet hold test in the hand stage: hands.h5 gets held (all
+    true once filtered), the hold rate over the hands tested and the test's settings; the file
+    validates against the schema."""
+    from cograsp.store import validate_file
+
+    run = tmp_path / "hold"
+    shutil.copytree(tiny_run, run)
+    oid = "builtin/box-0"
+    res = invoke("--quiet", "hand-grasps", "--run", str(run), "--objects", oid,
+                 "--set", "hands.keep_held=true")
+    assert res.exit_code == 0, res.output
+    path = RunFolder(run).path(oid, "hands")
+    arrays, attrs = read_file(path, "hands")
+    assert arrays["held"].dtype == bool and arrays["held"].all()
+    assert attrs["n_held"] == len(arrays["vertices"]) == len(arrays["pose"]) == attrs["n_accepted"]
+    assert 0 < attrs["n_tested"] and attrs["hold_rate"] == pytest.approx(attrs["n_held"] / attrs["n_tested"])
+    assert json.loads(attrs["hold_params"])["max_displacement_m"] == 0.02
+    assert attrs["outcome"] == ("ok" if attrs["n_held"] >= 6 else "shortfall")
+    assert validate_file(path) == []

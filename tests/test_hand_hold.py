@@ -1,0 +1,178 @@
+"""Hold test of hand grasps (cograsp.datagen.hand_hold): the rule on hand-computed
+displacements, gravity along the object axes, a two-sided pinch that holds and the same
+"hand" off the object or not touching it that fails, pieces of the real hand, bad input."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from cograsp.datagen.hand_hold import (
+    HOLD_DIRECTIONS,
+    HOLD_MAX_DISPLACEMENT_M,
+    PALM_PIECES,
+    hand_bones,
+    hand_pieces,
+    held_rule,
+    hold_test,
+)
+from cograsp.datagen.physics import SimObject
+from cograsp.errors import ConfigError, DataError
+
+pytest.importorskip("pybullet")
+
+BOX = SimObject.primitive("box", (0.04, 0.04, 0.04), 0.2)  # 4 cm cube, 200 g, centred
+
+
+def slab(lo, hi) -> np.ndarray:
+    """(8, 3) corners of an axis-aligned box."""
+    return np.array(np.meshgrid(*zip(lo, hi, strict=True))).reshape(3, -1).T
+
+
+def pinch(overlap_m: float, shift=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """A two-piece "hand": 1 cm plates (3 x 3 cm) on either side of BOX along x, each
+    ``overlap_m`` into it (negative: a gap), moved by ``shift``; (1, 16, 3) vertices and
+    (16,) piece labels."""
+    inner = 0.02 - overlap_m
+    a = slab((-inner - 0.01, -0.015, -0.015), (-inner, 0.015, 0.015))
+    b = slab((inner, -0.015, -0.015), (inner + 0.01, 0.015, 0.015))
+    return (np.r_[a, b] + np.asarray(shift))[None], np.r_[np.zeros(8, int), np.ones(8, int)]
+
+
+def test_the_rule_on_given_displacements():
+    d = np.full((4, 6), 0.005)
+    d[1, 3] = HOLD_MAX_DISPLACEMENT_M  # exactly 2 cm in one direction: moved, not held
+    d[2, 0] = 0.0199
+    d[3] = 0.5
+    assert held_rule(d).tolist() == [True, False, True, False]
+    assert held_rule(d, 0.001).tolist() == [False] * 4
+    with pytest.raises(ConfigError, match="directions"):
+        held_rule(np.zeros(6))
+
+
+def test_six_gravity_directions_along_the_object_axes():
+    assert HOLD_DIRECTIONS.shape == (6, 3)
+    assert np.allclose(np.abs(HOLD_DIRECTIONS).sum(axis=1), 1.0)  # unit, along one axis
+    assert np.allclose(HOLD_DIRECTIONS.sum(axis=0), 0.0)  # each axis both ways
+    assert {tuple(r) for r in np.abs(HOLD_DIRECTIONS)} == {(1, 0, 0), (0, 1, 0), (0, 0, 1)}
+
+
+def test_a_pinch_from_both_sides_holds_and_is_repeatable():
+    v, labels = pinch(0.001)
+    res = hold_test(BOX, v, labels)
+    assert res.held.tolist() == [True]
+    assert res.displacement_mm.shape == (1, 6) and (res.displacement_mm < 20).all()
+    assert res.rate == 1.0
+    again = hold_test(BOX, v, labels)
+    assert np.array_equal(again.displacement_mm, res.displacement_mm)
+
+
+def test_the_same_hand_off_the_object_fails():
+    v, labels = pinch(0.001, shift=(0.0, 0.0, 0.05))  # 5 cm up: both plates clear of the box
+    res = hold_test(BOX, v, labels)
+    assert res.held.tolist() == [False]
+    # gravity -z: the box falls away from the plates, nothing stops it
+    assert res.displacement_mm[0, 5] >= 20
+
+
+def test_plates_that_do_not_touch_hold_only_along_their_normal():
+    """With a 3 mm gap on each side nothing grips: gravity along +-x pushes the box 3 mm onto
+    a plate (held that way), along +-y and +-z it falls (the directions are the object axes)."""
+    v, labels = pinch(-0.003)
+    res = hold_test(BOX, v, labels)
+    d = res.displacement_mm[0]
+    assert res.held.tolist() == [False]
+    assert (d[:2] < 10).all() and (d[:2] > 1).all()
+    assert (d[2:] >= 20).all()
+
+
+def test_pieces_of_the_real_hand():
+    from scipy.spatial import Delaunay
+
+    from cograsp.datagen.hand_model import HandModel
+
+    model = HandModel.default()
+    labels = hand_bones(model)
+    assert labels.shape == (model.n_vertices,)
+    # 15 finger segments keep their bone; the wrist bone's vertices form PALM_PIECES cells
+    assert set(np.unique(labels)) == set(range(1, 16)) | set(range(16, 16 + PALM_PIECES))
+    assert np.array_equal(labels, hand_bones(model))  # deterministic
+    v = model.v_template.detach().cpu().double().numpy()
+    pieces = hand_pieces(v, labels)
+    assert len(pieces) == 15 + PALM_PIECES
+    for k, piece in zip(np.unique(labels), pieces, strict=True):
+        own = v[labels == k]
+        # a piece is the hull of its own vertices: every one inside (or on) it
+        assert (Delaunay(piece).find_simplex(own, tol=1e-9) >= 0).all()
+    assert len(hand_bones(model, palm_pieces=1).tolist()) == model.n_vertices
+    with pytest.raises(ConfigError, match="palm_pieces"):
+        hand_bones(model, palm_pieces=0)
+
+
+def tiny_record(**kw):
+    """An ObjectRecord with just what the physics reads: one 4 cm cube hull, 200 g."""
+    from cograsp.records import ObjectRecord
+
+    from scipy.spatial import ConvexHull
+
+    cube = slab((-0.02, -0.02, -0.02), (0.02, 0.02, 0.02))
+    faces = ConvexHull(cube).simplices.astype(np.int64)
+    fields = {f.name: None for f in dataclasses.fields(ObjectRecord)}
+    fields.update(object_id="test/cube", collision_hulls=((cube, faces),), mass_kg=0.2,
+                  center_of_mass=np.zeros(3), inertia=np.eye(3) * 0.2 * 0.04**2 / 6)
+    fields.update(kw)
+    return ObjectRecord(**fields)
+
+
+def test_bad_input_is_named():
+    assert SimObject.from_record(tiny_record()).mass_kg == 0.2
+    with pytest.raises(DataError, match="test/cube: no collision hulls"):
+        SimObject.from_record(tiny_record(collision_hulls=()))
+    with pytest.raises(DataError, match="must be > 0"):
+        SimObject.from_record(tiny_record(mass_kg=0.0))
+    v, labels = pinch(0.001)
+    with pytest.raises(ConfigError, match=r"hand_vertices must be \(n, V, 3\)"):
+        hold_test(BOX, v[0], labels)
+    with pytest.raises(ConfigError, match="bones has 3 entries for 16 vertices"):
+        hold_test(BOX, v, labels[:3])
+    with pytest.raises(ConfigError, match="duration_s"):
+        hold_test(BOX, v, labels, duration_s=0.0)
+    assert hold_test(BOX, np.zeros((0, 16, 3)), labels).held.shape == (0,)
+
+
+def test_a_record_cube_pinched_holds():
+    """The record path (hulls, inertia from the record) holds like the primitive box."""
+    v, labels = pinch(0.001)
+    assert hold_test(SimObject.from_record(tiny_record()), v, labels).held.tolist() == [True]
+
+
+def test_keep_held_filters_every_per_hand_dataset(monkeypatch):
+    """hands.keep_held (the stage's hold_hands): the rows of every per-hand dataset that did
+    not hold go, shared datasets stay; the attributes count the hands tested."""
+    from cograsp.datagen import hand_hold
+    from cograsp.datagen.grasps import PER_HAND, hold_hands
+
+    n = 4
+    held = np.array([True, False, True, False])
+    fake = hand_hold.HoldResults(held=held, displacement_mm=np.zeros((n, 6)), seconds=0.0,
+                                 params=hand_hold.hold_params())
+    monkeypatch.setattr(hand_hold, "hold_test", lambda *a, **k: fake)
+
+    class Model:  # hand_bones reads the skinning weights and the template only
+        import torch
+
+        weights = torch.eye(3)[[0, 1, 2, 0]]
+        v_template = torch.zeros(4, 3)
+
+    arrays = {k: np.arange(n * 2).reshape(n, 2) for k in PER_HAND if k != "held"}
+    arrays.update(faces=np.zeros((7, 3), np.int64), point_ids=np.arange(5))
+    out, attrs, _ = hold_hands(tiny_record(), Model(), arrays, keep_held=True)
+    for k in PER_HAND:
+        assert len(out[k]) == 2, k
+    assert out["held"].all() and np.array_equal(out["pose"], arrays["pose"][held])
+    assert len(out["faces"]) == 7 and len(out["point_ids"]) == 5
+    assert attrs["n_tested"] == 4 and attrs["n_held"] == 2 and attrs["hold_rate"] == 0.5
+    out, attrs, _ = hold_hands(tiny_record(), Model(), arrays, keep_held=False)
+    assert out["held"].tolist() == held.tolist() and len(out["pose"]) == n
