@@ -6,10 +6,11 @@ For one object and its hands (object frame):
 1. **The hand** is one fixed body per skinning bone: the convex hull of the posed vertices
    whose largest skinning weight is that bone (:func:`hand_bones`, :func:`hand_pieces`; 16
    pieces for MANO: the palm and three segments per digit), not shrunk. Its joints are
-   fixed: nothing closes or squeezes. Contact with it is compliant, the pick check's pad
-   contact (stiffness HAND_STIFFNESS, damping HAND_DAMPING), so an initial overlap (the
-   acceptance rule allows up to 5 mm both ways) acts as a spring pressing the object and not
-   as an impulse that throws it out; that overlap is the only source of grip force.
+   fixed: nothing closes or squeezes. Contact with it is compliant like finger pulp
+   (stiffness HAND_STIFFNESS 1e3 N/m, damping HAND_DAMPING), so an initial overlap (the
+   acceptance rule allows up to 5 mm both ways) acts as a spring pressing the object with a
+   few newtons, not as an impulse that throws it out; that overlap is the only source of
+   grip force. The pieces have no collision margin (Bullet's default adds 1 mm).
 2. **The object** is free with its collision hulls, mass, centre of mass and inertia
    (:class:`~cograsp.datagen.physics.SimObject`, the pick checks' body), lateral friction
    1.0 on object and hand (Bullet multiplies the two: 1.0), no spinning or rolling friction.
@@ -50,8 +51,14 @@ HOLD_MAX_DISPLACEMENT_M = 0.02  # held: the object's centre of mass stays this c
 HOLD_DIRECTIONS = np.array(
     [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.float64
 )
-HAND_STIFFNESS = 1e5  # N/m, contact stiffness of the hand pieces (the 2F-85 pads' value) ...
-HAND_DAMPING = 1e3  # ... and damping, N s/m
+# Contact with the hand is a spring: Bullet turns stiffness k and damping c into ERP/CFM, so a
+# steady overlap d presses with about k d per contact point. Human finger pulp is about 1 N/mm
+# at light loads, stiffening with force: with k = 1e3 N/m a 3 mm overlap presses with ~3 N, a
+# hand's grip on a light object. The 2F-85 pads' 1e5 N/m (a force-limited motor keeps their
+# overlap to fractions of a mm) made the 1-5 mm overlaps of synthesised hands press with
+# ~1000 N on an 80 g mug and squeeze it out (docs/hand_grasps.md, "Hold test").
+HAND_STIFFNESS = 1e3  # N/m, contact stiffness of the hand pieces ...
+HAND_DAMPING = 20.0  # ... and damping, N s/m: 2 sqrt(k m), critical for 100 g on one contact
 MIN_PIECE_VERTICES = 4  # a piece with fewer posed vertices (or a flat set) is left out
 PALM_PIECES = 16  # the wrist bone's vertices (the palm and back of the hand) are split into
 # this many cells on the flat template (farthest-point seeds, nearest seed): one hull of the
