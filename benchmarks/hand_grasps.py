@@ -1,10 +1,11 @@
 """Speed and region rates of the hand grasp synthesiser, on the built-in and YCB objects.
 
     python benchmarks/hand_grasps.py [--num 20] [--steps 80] [--batch 64] [--no-off]
+                                     [--ycb all | --ycb 025_mug,032_knife] [--no-builtin]
 
 For each object (builtin/mug-0, builtin/screwdriver-0 and the YCB 025_mug, 032_knife,
 037_scissors, 043_phillips_screwdriver from ../shared/ycb, imported into a temporary
-catalogue) it runs :func:`synthesize_hand_grasps` with the human-preference prior on (and,
+catalogue; ``--ycb all`` takes every object of the mirror instead) it runs :func:`synthesize_hand_grasps` with the human-preference prior on (and,
 unless ``--no-off``, off) and prints:
 
 - ``field``: seconds to build the voxel SDF, the region grid and the exact-test indexes;
@@ -22,6 +23,12 @@ unless ``--no-off``, off) and prints:
   object (the synthesiser's exact measure) and ``o-in-h`` the deepest object surface sample
   inside the closed hand (:func:`object_in_hand` on a fresh draw of samples, seed 1, not the
   synthesiser's);
+- ``hold``: share of the kept hands that pass the PyBullet hold test
+  (:func:`~cograsp.datagen.hand_hold.hold_test`: the hand fixed, gravity along +-x, +-y, +-z
+  of the object frame for 1 s each, the object's centre within 2 cm throughout); ``eject``:
+  share of the kept hands whose initial overlap alone, with no gravity, pushes the object 2 cm
+  away within 1 s (a diagnostic: unbalanced contact, not a missing grip); ``hold s``: seconds
+  of the hold test per hand;
 - diversity of the kept hands: ``q std`` the mean over the 45 pose DoF of their standard
   deviation (rad), ``palm std`` the RMS distance of the palm centres from their mean (mm),
   ``len std`` the standard deviation of the hand length (wrist joint to middle fingertip of
@@ -54,7 +61,9 @@ from cograsp.datagen.hand_grasps import (
     synthesize_hand_grasps,
     trilinear_torch,
 )
+from cograsp.datagen.hand_hold import HOLD_MAX_DISPLACEMENT_M, HoldSim, hand_bones, hold_test
 from cograsp.datagen.hand_model import HandModel
+from cograsp.datagen.physics import SimObject
 from cograsp.datagen.sdf import VoxelSDF
 from cograsp.datasets.catalog import Catalog, build_builtin, import_ycb
 from cograsp.records import ObjectRecord
@@ -65,14 +74,37 @@ BUILTIN = ("builtin/mug-0", "builtin/screwdriver-0")
 YCB_IDS = ("025_mug", "032_knife", "037_scissors", "043_phillips_screwdriver")
 
 
-def objects(tmp: Path) -> list[ObjectRecord]:
-    cfg = build_config(preset="tiny")
-    out = [build_builtin(name, cfg) for name in BUILTIN]
-    if YCB.is_dir():
+def objects(tmp: Path, ycb_ids=YCB_IDS, builtin: bool = True, decompose: bool = False
+            ) -> list[ObjectRecord]:
+    """The benchmark's objects. ``decompose``: convex decomposition (V-HACD) of the collision
+    parts, as a run's default config does; without it (the tiny preset) every object is one
+    convex hull, too coarse for the hold test."""
+    cfg = build_config(preset="tiny", explicit={"objects": {"decompose": decompose}})
+    out = [build_builtin(name, cfg) for name in BUILTIN] if builtin else []
+    if YCB.is_dir() and ycb_ids:
+        if ycb_ids == "all":
+            ycb_ids = sorted(p.name for p in YCB.iterdir() if (p / "google_16k").is_dir())
         cat = Catalog(tmp)
-        import_ycb(cat, YCB, cfg, ids=list(YCB_IDS))
-        out += [ObjectRecord.from_arrays(*cat.load(f"ycb/{i}")) for i in YCB_IDS]
+        import_ycb(cat, YCB, cfg, ids=list(ycb_ids))
+        out += [ObjectRecord.from_arrays(*cat.load(f"ycb/{i}")) for i in ycb_ids]
     return out
+
+
+def hold_columns(rec: ObjectRecord, vertices: np.ndarray, bones: np.ndarray) -> dict:
+    """Hold rate, ejection share (no gravity) and seconds per hand of kept hands."""
+    nan = float("nan")
+    if len(vertices) == 0:
+        return {"hold": nan, "eject": nan, "hold_s": nan, "held": 0, "n": 0}
+    from cograsp.datagen.hand_hold import hand_pieces
+
+    sim_object = SimObject.from_record(rec)
+    res = hold_test(sim_object, vertices, bones)
+    with HoldSim(sim_object) as sim:
+        still = np.array([sim.run(hand_pieces(v, bones), directions=np.zeros((1, 3)))[0]
+                          for v in np.asarray(vertices, np.float64)])
+    return {"hold": res.rate, "eject": float(np.mean(still >= HOLD_MAX_DISPLACEMENT_M)),
+            "hold_s": res.seconds / len(vertices), "held": int(res.held.sum()),
+            "n": len(vertices)}
 
 
 def contact_share(rec: ObjectRecord, vertices: np.ndarray) -> float:
@@ -140,13 +172,18 @@ def main() -> None:
     parser.add_argument("--no-off", action="store_true", help="skip the prior-off runs")
     parser.add_argument("--save", type=Path, help="write the kept hands here (npz per run)")
     parser.add_argument("--metrics", type=Path, help="only print metrics of hands saved here")
+    parser.add_argument("--ycb", default=",".join(YCB_IDS),
+                        help="YCB mirror objects: comma-separated ids, or all")
+    parser.add_argument("--no-builtin", action="store_true", help="skip the built-in objects")
     args = parser.parse_args()
+    ycb_ids = "all" if args.ycb == "all" else tuple(i for i in args.ycb.split(",") if i)
     model = HandModel.default()
+    bones = hand_bones(model)
     if args.metrics:
         print(f"{'object':28s} {'prior':5s} {'h-in-o':>6s} {'o-in-h':>6s} {'q std':>5s} "
               f"{'palm std':>8s} {'len std':>7s}")
         with tempfile.TemporaryDirectory() as tmp:
-            for rec in objects(Path(tmp)):
+            for rec in objects(Path(tmp), ycb_ids, not args.no_builtin):
                 for prior in (True,) if args.no_off else (True, False):
                     f = args.metrics / f"{rec.object_id.replace('/', '_')}_{int(prior)}.npz"
                     if not f.is_file():
@@ -160,12 +197,13 @@ def main() -> None:
         f"{'object':28s} {'prior':5s} {'outcome':9s} {'kept':>4s} {'field':>6s} "
         f"{'opt':>6s} {'meas':>5s} {'acc/s':>6s} {'reject':>6s} {'sdf q':>6s} "
         f"{'sdf f+b':>7s} {'region':>6s} {'contact':>7s} {'area':>5s} "
-        f"{'h-in-o':>6s} {'o-in-h':>6s} {'q std':>5s} {'palm std':>8s} {'len std':>7s}"
+        f"{'h-in-o':>6s} {'o-in-h':>6s} {'q std':>5s} {'palm std':>8s} {'len std':>7s} "
+        f"{'hold':>5s} {'eject':>5s} {'hold s':>6s}"
     )
     print(header)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for rec in objects(Path(tmp)):
+        for rec in objects(Path(tmp), ycb_ids, not args.no_builtin, decompose=True):
             for prior in (True,) if args.no_off else (True, False):
                 hg = synthesize_hand_grasps(
                     model,
@@ -189,7 +227,9 @@ def main() -> None:
                 region = float(np.mean(hg.region_vertices >= 3)) if hg.n_accepted else 0.0
                 contact = contact_share(rec, hg.vertices) if hg.n_accepted else float("nan")
                 m = kept_metrics(model, rec, hg.vertices, hg.pose, hg.betas, hg.penetration_mm)
-                rows.append((prior, rate, reject, region, contact, m["o_in_h"]))
+                h = hold_columns(rec, hg.vertices, bones)
+                rows.append((prior, rate, reject, region, contact, m["o_in_h"], h["hold"],
+                             h["eject"], h["held"], h["n"]))
                 if args.save:
                     args.save.mkdir(parents=True, exist_ok=True)
                     np.savez(args.save / f"{rec.object_id.replace('/', '_')}_{int(prior)}.npz",
@@ -200,7 +240,7 @@ def main() -> None:
                     f"{hg.n_accepted:4d} {s['field_s']:6.2f} {s['optimise_s']:6.2f} "
                     f"{s['measure_s']:5.2f} {rate:6.1f} {reject:6.2f} {s['sdf_query_s']:6.2f} "
                     f"{alone:7.2f} {region:6.2f} {contact:7.2f} {region_area(rec):5.2f} "
-                    f"{metrics_row(m)}",
+                    f"{metrics_row(m)} {h['hold']:5.2f} {h['eject']:5.2f} {h['hold_s']:6.2f}",
                     flush=True,
                 )
     for prior in (True, False):
@@ -211,7 +251,8 @@ def main() -> None:
                 f"{'median':28s} {'on' if prior else 'off':5s} acc/s {med[0]:.1f}  "
                 f"reject {med[1]:.2f}  region {med[2]:.2f} (pooled mean "
                 f"{np.mean([r[3] for r in sel]):.2f})  contact {med[3]:.2f}  o-in-h max "
-                f"{np.nanmax([r[5] for r in sel]):.1f} mm"
+                f"{np.nanmax([r[5] for r in sel]):.1f} mm  hold {med[5]:.2f} (pooled "
+                f"{sum(r[8] for r in sel)}/{sum(r[9] for r in sel)} hands)  eject {med[6]:.2f}"
             )
 
 

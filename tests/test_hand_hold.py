@@ -113,9 +113,9 @@ def test_pieces_of_the_real_hand():
 
 def tiny_record(**kw):
     """An ObjectRecord with just what the physics reads: one 4 cm cube hull, 200 g."""
-    from cograsp.records import ObjectRecord
-
     from scipy.spatial import ConvexHull
+
+    from cograsp.records import ObjectRecord
 
     cube = slab((-0.02, -0.02, -0.02), (0.02, 0.02, 0.02))
     faces = ConvexHull(cube).simplices.astype(np.int64)
@@ -176,3 +176,28 @@ def test_keep_held_filters_every_per_hand_dataset(monkeypatch):
     assert attrs["n_tested"] == 4 and attrs["n_held"] == 2 and attrs["hold_rate"] == 0.5
     out, attrs, _ = hold_hands(tiny_record(), Model(), arrays, keep_held=False)
     assert out["held"].tolist() == held.tolist() and len(out["pose"]) == n
+
+
+@pytest.mark.slow
+def test_synthesised_hands_reproduce_and_fail_away_from_the_object():
+    """Real hands (the synthesiser on the built-in screwdriver, V-HACD hulls): the same held
+    flags and displacements twice, and every hand moved 10 cm off the object fails, falling
+    freely in every direction."""
+    from cograsp.config import build_config
+    from cograsp.datagen.hand_grasps import synthesize_hand_grasps
+    from cograsp.datagen.hand_model import HandModel
+    from cograsp.datasets.catalog import build_builtin
+
+    model = HandModel.default()
+    rec = build_builtin("builtin/screwdriver-0", build_config())  # decompose on
+    hands = synthesize_hand_grasps(model, rec.volume_vertices, rec.volume_faces, 6,
+                                   np.random.default_rng(0), render_vertices=rec.vertices,
+                                   render_faces=rec.faces, region_mask=rec.region_mask,
+                                   steps=50, batch=16)
+    assert hands.n_accepted >= 3
+    obj, labels = SimObject.from_record(rec), hand_bones(model)
+    a = hold_test(obj, hands.vertices, labels)
+    b = hold_test(obj, hands.vertices, labels)
+    assert np.array_equal(a.held, b.held) and np.array_equal(a.displacement_mm, b.displacement_mm)
+    away = hold_test(obj, hands.vertices + np.array([0.0, 0.0, 0.10], np.float32), labels)
+    assert not away.held.any() and (away.displacement_mm >= 20).all()
