@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from cograsp.cli import app
+from cograsp.cli import PIPELINE_STAGES, app
 from cograsp.records import ObjectRecord
 from cograsp.run import RunFolder
 from cograsp.store import read_file
@@ -119,12 +119,17 @@ def test_completion_is_on_the_surface(tiny_run):
 
 
 def test_serial_and_two_workers_give_equal_datasets(tiny_run, tmp_path):
+    """The data stages (the ones spread over workers) on a 2-worker pool; the steps after them
+    train in the command's process and select / check only the one test object of the tiny set
+    (a slow test in test_ray.py compares the whole pipeline on the pool)."""
     pool = tmp_path / "pool"
-    res = invoke("--quiet", "pipeline", "--preset", "tiny", "--out", str(pool), "--executor", "process", "--workers", "2")
+    res = invoke("--quiet", "pipeline", "--preset", "tiny", "--out", str(pool), "--executor", "process",
+                 "--workers", "2", "--until", "label")
     assert res.exit_code == 0, res.output
     a, b = RunFolder(tiny_run), RunFolder(pool)
-    assert sorted(a.files) == sorted(b.files)
-    for rel in a.files:
+    data = sorted(rel for rel, entry in a.files.items() if entry.stage in PIPELINE_STAGES)
+    assert data and sorted(b.files) == data
+    for rel in data:
         da, db = _datasets(tiny_run / rel), _datasets(pool / rel)
         assert sorted(da) == sorted(db), rel
         for name in da:
