@@ -248,15 +248,67 @@ def complete(
     run: RunOpt, objects: ObjectsOpt = None, preset: PresetOpt = None, config: ConfigOpt = None,
     set_: SetOpt = None, force: ForceOpt = False, executor: ExecutorOpt = None,
     workers: WorkersOpt = None, fail_fast: FailFastOpt = False, seed: SeedOpt = None,
-    method: Annotated[str | None, typer.Option("--method", help="oracle: sample the object mesh")] = None,
+    method: Annotated[str | None, typer.Option("--method", help="oracle (sample the object mesh) | partial (the "
+                                                               "view as is) | symmetry | learned")] = None,
     n_points: Annotated[int | None, typer.Option("--points", help="points in PC^c")] = None,
+    view: Annotated[int | None, typer.Option("--view", help="view completed from (not oracle)")] = None,
+    model: Annotated[str | None, typer.Option("--model", help="completion checkpoint for --method learned "
+                                                              "(default: the shipped one)")] = None,
     catalog: CatalogOpt = None,
 ) -> None:
-    """Complete each object's cloud into PC^c (objects/<id>/completion.h5)."""
+    """Complete each object's cloud into PC^c (objects/<id>/completion.h5): from the mesh
+    (oracle) or from one rendered partial view (partial, symmetry, learned; docs/perception.md)."""
     _use_catalog(catalog)
-    explicit = {"complete": {"method": method, "n_points": n_points}}
+    explicit = {"complete": {"method": method, "n_points": n_points, "view": view, "model": model}}
     _stage_command(["complete"], run, objects, preset, config, set_, force, executor, workers,
                    fail_fast, seed, explicit)
+
+
+@app.command("train-completion")
+@handle_errors
+def train_completion(
+    out_path: Annotated[Path, typer.Option("--out", help="checkpoint to write (a .json with the recipe, the "
+                                                         "object split and timings is written beside it)")] = Path("completion_net.pt"),
+    ycb: Annotated[Path | None, typer.Option("--ycb", help="YCB folder (official layout): its objects join the "
+                                                           "split (test: see docs/perception.md)")] = None,
+    work: Annotated[Path | None, typer.Option("--work", help="folder for the rendered training data (kept: a "
+                                                             "rerun reuses it; default: <catalogue>/completion-data)")] = None,
+    per_family: Annotated[int, typer.Option("--per-family", help="procedural training instances per family")] = 12,
+    val_per_family: Annotated[int, typer.Option("--val-per-family", help="validation instances per family")] = 2,
+    test_per_family: Annotated[int, typer.Option("--test-per-family", help="test instances per family "
+                                                                           "(recorded, never rendered here)")] = 2,
+    epochs: Annotated[int, typer.Option("--epochs", help="passes over the training views")] = 60,
+    minutes: Annotated[float, typer.Option("--minutes", help="wall-clock training budget")] = 15.0,
+    scenes: Annotated[int, typer.Option("--scenes", help="cluttered scenes rendered for training")] = 24,
+    workers: WorkersOpt = None,
+    seed: SeedOpt = None,
+) -> None:
+    """Train the completion net on rendered partial views (single objects and cluttered
+    scenes) of procedural instances (seeds from 1000) and YCB scans, split by object. The
+    shipped net is `cograsp train-completion --ycb DIR --out training/data/completion_net.pt`."""
+    from cograsp.datasets.catalog import catalog_root
+    from cograsp.training.completion import DataSettings, TrainSettings, train_from_scratch
+
+    work = work or catalog_root() / "completion-data"
+    with _progress() as bar:
+        data_task = bar.add_task("rendering training views", total=None)
+        task = bar.add_task("training the completion net", total=epochs)
+
+        def report(row: dict) -> None:
+            bar.update(data_task, completed=1, total=1)
+            bar.update(task, completed=row["epoch"],
+                       description=f"epoch {row['epoch']}: loss {row['loss']:.3f}, "
+                                   f"val Chamfer-L1 {row['val_chamfer_l1_mm']:.2f} mm")
+
+        doc = train_from_scratch(out_path, work, ycb=ycb, per_family=per_family,
+                                 val_per_family=val_per_family, test_per_family=test_per_family,
+                                 data=DataSettings(scenes=scenes),
+                                 settings=TrainSettings(epochs=epochs, max_minutes=minutes, seed=seed or 0),
+                                 workers=workers or 2, command=command_line(), progress=report)
+    out.print(f"wrote {out_path} ({doc['n_parameters']} parameters): best epoch {doc['best_epoch']} of "
+              f"{doc['epochs_run']}, validation Chamfer-L1 {doc['val_chamfer_l1_mm']:.2f} mm; data "
+              f"{doc['data_wall_s'] / 60:.1f} min wall ({doc['data_cpu_s'] / 60:.1f} CPU-min), training "
+              f"{doc['train_wall_s'] / 60:.1f} min wall ({doc['train_cpu_s'] / 60:.1f} CPU-min)", highlight=False)
 
 
 @app.command("robot-grasps")

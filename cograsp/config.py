@@ -80,8 +80,14 @@ class RenderConfig:
 
 @dataclass(frozen=True)
 class CompleteConfig:
-    method: str = opt("oracle", "completion method: oracle samples the mesh surface", choices=("oracle",))
+    method: str = opt("oracle", "completion method: oracle samples the mesh surface; partial (the view as "
+                                "is), symmetry (the view and its mirror image) and learned (the completion "
+                                "net) start from one partial view (docs/perception.md)",
+                      choices=("oracle", "partial", "symmetry", "learned"))
     n_points: int = opt(1024, "points in the completed cloud PC^c", low=16, high=1_000_000)
+    view: int = opt(0, "view of views.h5 that partial, symmetry and learned complete from", low=0)
+    model: str = opt("", "completion-net checkpoint for method learned (empty: the one shipped in the "
+                         "package; `cograsp train-completion` makes another)")
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 SCHEMA_MAJOR = 1
-SCHEMA_MINOR = 2  # 1.1: hands.h5 object_in_hand_mm (two-way penetration); 1.2: region.h5
+SCHEMA_MINOR = 3  # 1.1: hands.h5 object_in_hand_mm (two-way penetration); 1.2: region.h5;
+# 1.3: completion.h5 view, model, model_sha256, normals (completion methods other than oracle)
 SCHEMA = f"cograsp/{SCHEMA_MAJOR}.{SCHEMA_MINOR}"
 
 # Root attributes every file carries (DESIGN.md "Data").
@@ -135,10 +136,15 @@ COMPLETION = FileKind(
     stage="complete",
     doc="The completed cloud PC^c of one object.",
     datasets=(
-        Dataset("points", "f4", ("N", 3), "PC^c, evenly sampled on the surface", "object"),
+        Dataset("points", "f4", ("N", 3), "PC^c (oracle: evenly sampled on the surface)", "object"),
         Dataset("normals", "f4", ("N", 3), "outward unit normals at the points", "object"),
     ),
-    attrs={"method": "oracle (sampled from the mesh)"},
+    attrs={"method": "oracle (sampled from the mesh) | partial (the view's points) | symmetry (the view "
+                     "and its mirror image) | learned (the completion net); docs/perception.md",
+           "view": "views.h5 view completed from (-1: oracle; since cograsp/1.3)",
+           "model": "completion checkpoint (learned; else empty)",
+           "model_sha256": "its sha256 (learned; else empty)",
+           "normals": "mesh (face normals) | pca (k-NN PCA, oriented outward)"},
 )
 
 ROBOT = FileKind(

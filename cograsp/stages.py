@@ -50,6 +50,14 @@ class Stage:
     help: str = ""
     # for scene stages: plan(cfg, object_ids) -> {scene_id: [object ids]}
     plan: str | None = None
+    # where what it reads depends on the config: "module:function", fn(cfg) -> kinds (else reads)
+    reads_for: str | None = None
+
+    def reads_of(self, cfg: Config | None) -> tuple[str, ...]:
+        """The file kinds this stage reads under ``cfg`` (``reads`` without a config)."""
+        if self.reads_for is None or cfg is None:
+            return self.reads
+        return tuple(_import(self.reads_for)(cfg))
 
 
 @dataclass(frozen=True)
@@ -168,15 +176,15 @@ class StageSummary:
     failed: dict[str, str] = field(default_factory=dict)
 
 
-def upstream(names: list[str]) -> list[str]:
-    """``names`` with every stage they need before them, in dependency order."""
+def upstream(names: list[str], cfg: Config | None = None) -> list[str]:
+    """``names`` with every stage they need before them (under ``cfg``), in dependency order."""
     load_stages()
     order: list[str] = []
 
     def visit(name: str) -> None:
         if name in order:
             return
-        for kind in STAGES[name].reads:
+        for kind in STAGES[name].reads_of(cfg):
             visit(producer_of(kind).name)
         order.append(name)
 
@@ -202,7 +210,7 @@ def run_stages(run: RunFolder, names: list[str], object_ids: list[str], cfg: Con
     summaries = []
     failed_units: set[str] = set()
     try:
-        for name in upstream(names):
+        for name in upstream(names, cfg):
             stage = STAGES[name]
             summary = _run_one(run, stage, object_ids, cfg, ex, force and name in names,
                                reporter, failed_units)
@@ -232,7 +240,7 @@ def _run_one(run: RunFolder, stage: Stage, object_ids: list[str], cfg: Config, e
             summary.failed[unit] = f"skipped: upstream failure of {', '.join(blocked)}"
             continue
         inputs, missing = {}, []
-        for kind in stage.reads:
+        for kind in stage.reads_of(cfg):
             for m in members if stage.unit == "scene" else (unit,):
                 rel = run.rel_path(m, kind)
                 sha = run.verified_sha(rel)

@@ -1,4 +1,4 @@
-"""Stage glue for partial views, cluttered scenes and oracle completion.
+"""Stage glue for partial views, cluttered scenes and completion.
 
 The rendering itself lives in :mod:`cograsp.datagen.render` (pure functions over arrays);
 these functions turn an object record into its inputs and a :class:`~cograsp.datagen.render.ViewSet`
@@ -185,9 +185,37 @@ def _farthest_point_indices(points: np.ndarray, n: int, rng: np.random.Generator
 
 
 def complete_stage(ctx: UnitContext) -> Product:
+    """PC^c of one object by ``complete.method`` (:mod:`cograsp.datagen.completion`): oracle
+    samples the mesh; partial, symmetry and learned start from view ``complete.view`` of
+    views.h5 alone (its points and camera pose)."""
+    c = ctx.cfg.complete
     rec = ObjectRecord.from_arrays(*ctx.read("object"))
-    points, normals = oracle_completion(rec, ctx.cfg.complete.n_points, ctx.rng())
-    return Product({"points": points, "normals": normals}, {"method": ctx.cfg.complete.method})
+    attrs: dict[str, object] = {"method": c.method, "view": -1, "model": "", "model_sha256": ""}
+    if c.method == "oracle":
+        points, normals = oracle_completion(rec, c.n_points, ctx.rng())
+        return Product({"points": points, "normals": normals}, {**attrs, "normals": "mesh"})
+    from cograsp.datagen.completion import complete_partial, load_completion_net
+    from cograsp.errors import DataError
+
+    arrays, _ = ctx.read("views")
+    offsets = arrays["cloud/offsets"]
+    n_views = len(offsets) - 1
+    if not 0 <= c.view < n_views:
+        raise DataError(f"{ctx.unit}: complete.view = {c.view}, but views.h5 has {n_views} views")
+    pts = arrays["cloud/points_in_object"][offsets[c.view]:offsets[c.view + 1]]
+    net = load_completion_net(c.model) if c.method == "learned" else None
+    points, normals = complete_partial(
+        c.method, pts, arrays["world_from_object"], arrays["cameras/world_from_camera"][c.view],
+        c.n_points, ctx.rng(), object_id=f"{ctx.unit} (view {c.view})", net=net)
+    attrs.update(view=c.view, normals="pca")
+    if net is not None:
+        attrs.update(model=net.path, model_sha256=net.sha256)
+    return Product({"points": points, "normals": normals}, attrs)
+
+
+def complete_reads(cfg: Config) -> tuple[str, ...]:
+    """File kinds the complete stage reads: the views too, unless the oracle samples the mesh."""
+    return ("object",) if cfg.complete.method == "oracle" else ("object", "views")
 
 
 register(Stage(name="render", kind="views", sections=("render",), reads=("object",),
@@ -199,4 +227,6 @@ register(Stage(name="scenes", kind="scene", sections=("render",), reads=("object
                help="cluttered scenes: objects dropped on a table, settled and rendered"))
 register(Stage(name="complete", kind="completion", sections=("complete",), reads=("object",),
                compute="cograsp.datagen.views:complete_stage",
-               help="completed clouds PC^c (oracle: sampled from the mesh)"))
+               reads_for="cograsp.datagen.views:complete_reads",
+               help="completed clouds PC^c (oracle: sampled from the mesh; partial, symmetry or "
+                    "learned: from one partial view)"))
