@@ -280,6 +280,8 @@ def train_completion(
     epochs: Annotated[int, typer.Option("--epochs", help="passes over the training views")] = 60,
     minutes: Annotated[float, typer.Option("--minutes", help="wall-clock training budget")] = 15.0,
     scenes: Annotated[int, typer.Option("--scenes", help="cluttered scenes rendered for training")] = 24,
+    threads: Annotated[int, typer.Option("--threads", help="torch threads while training (at most 2 on a "
+                                                           "shared 2-core machine; 1 measured 6x faster under load)")] = 1,
     workers: WorkersOpt = None,
     seed: SeedOpt = None,
 ) -> None:
@@ -303,7 +305,8 @@ def train_completion(
         doc = train_from_scratch(out_path, work, ycb=ycb, per_family=per_family,
                                  val_per_family=val_per_family, test_per_family=test_per_family,
                                  data=DataSettings(scenes=scenes),
-                                 settings=TrainSettings(epochs=epochs, max_minutes=minutes, seed=seed or 0),
+                                 settings=TrainSettings(epochs=epochs, max_minutes=minutes, threads=threads,
+                                                        seed=seed or 0),
                                  workers=workers or 2, command=command_line(), progress=report)
     out.print(f"wrote {out_path} ({doc['n_parameters']} parameters): best epoch {doc['best_epoch']} of "
               f"{doc['epochs_run']}, validation Chamfer-L1 {doc['val_chamfer_l1_mm']:.2f} mm; data "

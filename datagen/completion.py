@@ -155,17 +155,25 @@ def chamfer_l1(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
     a : (B, N, 3), b : (B, M, 3) float, same units; returns (B,) in those units. Euclidean
     (not squared) distances, as PCN/PoinTr's CD-L1. The nearest neighbours are found without
-    gradients (one batched distance matrix); the distances are then recomputed from the
-    gathered pairs, so the backward pass costs O(N + M), not O(N M). The gradient is the
-    same as through the full matrix (the min is piecewise the chosen pair's distance).
+    gradients by KD-trees (no N x M matrix: on 2 CPU cores a batched distance matrix and its
+    argmin cost several times more); the distances are then recomputed from the gathered
+    pairs, so the backward pass costs O(N + M). The gradient is the same as through the full
+    matrix (the min is piecewise the chosen pair's distance).
     """
-    with torch.no_grad():
-        d = torch.cdist(a, b)
-        ia = d.argmin(dim=2)  # (B, N): nearest b of every a
-        ib = d.argmin(dim=1)  # (B, M): nearest a of every b
+    ia, ib = _nearest_indices(a.detach(), b.detach())
     nb = torch.gather(b, 1, ia.unsqueeze(-1).expand(-1, -1, 3))
     na = torch.gather(a, 1, ib.unsqueeze(-1).expand(-1, -1, 3))
     return 0.5 * ((a - nb).norm(dim=2).mean(dim=1) + (b - na).norm(dim=2).mean(dim=1))
+
+
+def _nearest_indices(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, N) index of the nearest b of every a, and (B, M) of the nearest a of every b."""
+    from scipy.spatial import cKDTree
+
+    an, bn = a.double().numpy(), b.double().numpy()
+    ia = np.stack([cKDTree(y).query(x)[1] for x, y in zip(an, bn, strict=True)])
+    ib = np.stack([cKDTree(x).query(y)[1] for x, y in zip(an, bn, strict=True)])
+    return torch.from_numpy(ia.astype(np.int64)), torch.from_numpy(ib.astype(np.int64))
 
 
 def chamfer_l1_ref(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

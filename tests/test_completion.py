@@ -134,7 +134,7 @@ def tiny_checkpoint(tmp_path_factory):
     rng = np.random.default_rng(5)
     samples, surface = _sphere_views(8, rng)
     out = tmp_path_factory.mktemp("completion") / "net.pt"
-    settings = TrainSettings(epochs=50, batch=8, lr=1e-2, n_input=32, n_target=128, n_coarse_target=32,
+    settings = TrainSettings(epochs=30, batch=8, lr=1e-2, n_input=32, n_target=128, n_coarse_target=32,
                              max_minutes=1.0, threads=1, net=TINY_NET)
     doc = train_completion_net(samples, samples[:2], {"synthetic/sphere": surface}, out, settings)
     return out, doc, samples, surface
@@ -169,10 +169,12 @@ def test_completion_outputs_are_in_the_object_frame():
     seen_world = samples[0].points_in_object
     seen_obj = transform(np.linalg.inv(world_from_object), seen_world)
     truth_obj = transform(np.linalg.inv(world_from_object), surface)
-    for method in ("partial", "symmetry"):
+    # the partial's points are the seen ones: all on the surface after the frame round trip;
+    # the symmetry's are half seen, half mirrored off the sphere (a cap's centroid is near it)
+    for method, share in (("partial", 0.99), ("symmetry", 0.45)):
         pts, _ = complete_partial(method, seen_obj, world_from_object, samples[0].world_from_camera, 256,
                                   np.random.default_rng(0), object_id="synthetic/sphere")
-        assert completion_metrics(pts, truth_obj).precision > 0.9
+        assert completion_metrics(pts, truth_obj, threshold=0.002).precision > share
 
 
 @pytest.mark.parametrize("bad", ["empty", "nan"])
@@ -183,9 +185,19 @@ def test_bad_partial_clouds_raise_an_error_naming_the_object(bad):
                          np.random.default_rng(0), object_id="builtin/mug-7 (view 2)")
 
 
+def test_only_the_view_based_methods_make_the_complete_stage_read_views():
+    from cograsp.config import build_config
+    from cograsp.stages import upstream
+
+    assert upstream(["complete"], build_config(preset="tiny")) == ["objects", "complete"]
+    for method in ("partial", "symmetry", "learned"):
+        cfg = build_config(preset="tiny", sets=[f"complete.method={method}"])
+        assert upstream(["complete"], cfg) == ["objects", "render", "complete"]
+
+
+@pytest.mark.slow  # renders an object and runs three commands: ~20 s on 2 busy cores
 def test_complete_command_learned_and_partial_from_a_rendered_view(tmp_path, tiny_checkpoint):
     from cograsp.cli import app
-    from cograsp.stages import upstream
 
     out, *_ = tiny_checkpoint
     run = tmp_path / "run"
@@ -203,9 +215,3 @@ def test_complete_command_learned_and_partial_from_a_rendered_view(tmp_path, tin
     res = runner.invoke(app, ["complete", "--run", str(run), "--objects", "builtin/box-0", "--preset", "tiny",
                               "--executor", "serial", "--method", "partial", "--view", "5"])
     assert res.exit_code == 1 and "builtin/box-0: complete.view = 5, but views.h5 has 2 views" in res.output
-    # the oracle reads no views: `cograsp complete` alone renders nothing for it
-    from cograsp.config import build_config
-
-    assert upstream(["complete"], build_config(preset="tiny")) == ["objects", "complete"]
-    assert upstream(["complete"], build_config(preset="tiny", sets=["complete.method=learned"])) == [
-        "objects", "render", "complete"]
