@@ -31,7 +31,7 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=8, help="single-object views per test object")
     ap.add_argument("--scenes", type=int, default=8, help="cluttered scenes of test objects")
     ap.add_argument("--points", type=int, default=1024, help="points in each PC^c")
-    ap.add_argument("--threads", type=int, default=2, help="torch threads")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument("--workers", type=int, default=2, help="render worker processes")
     ap.add_argument("--render-only", action="store_true", help="render the test views and stop")
     ap.add_argument("--json", type=Path, default=None, help="also write the rows and summary here")
@@ -73,6 +73,7 @@ def main() -> None:
         rec = ObjectRecord.from_arrays(*read_file(folder.path(oid, "object"), "object"))
         oracle[oid] = oracle_completion(rec, args.points, rng_for(0, oid, "complete"))[0]
     net = load_completion_net(model)
+    score_samples(samples[:1], truth, net, oracle, n_points=args.points)  # warm-up (imports, first calls)
     rows = score_samples(samples, truth, net, oracle, n_points=args.points)
 
     print(f"\ncompletion on {len(test)} test objects ({len(samples)} views), checkpoint {model} "

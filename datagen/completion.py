@@ -104,6 +104,19 @@ def check_partial(points: np.ndarray, object_id: str, what: str = "partial cloud
     return p
 
 
+def thin(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` evenly spread rows of ``points`` (p, 3): farthest-point sampling over a random
+    subset of at most ``4 n`` of them (the FPS loop costs O(p n); a 640 x 480 view of a box has
+    ~20k points), or :func:`resample` when there are fewer than ``n``."""
+    from cograsp.datagen.views import _farthest_point_indices
+
+    if len(points) < n:
+        return resample(points, n, rng)
+    if len(points) > 4 * n:
+        points = np.asarray(points)[rng.choice(len(points), size=4 * n, replace=False)]
+    return np.asarray(points)[_farthest_point_indices(np.asarray(points), n, rng)]
+
+
 def resample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     """``n`` rows of ``points`` (n_in, 3): a random subset, or with repetition when fewer."""
     idx = rng.choice(len(points), size=n, replace=len(points) < n)
@@ -371,19 +384,16 @@ def complete_partial(method: str, points_in_object: np.ndarray, world_from_objec
     world_from_camera : (4, 4) the object's and the camera's poses. Returns points and outward
     unit normals, (n, 3) float32 each, object frame.
     """
-    from cograsp.datagen.views import _farthest_point_indices
-
     p_obj = check_partial(points_in_object, object_id)
     view_from_world = np.linalg.inv(world_from_view(world_from_camera))
     view_from_object = view_from_world @ np.asarray(world_from_object, np.float64)
     p_view = transform(view_from_object, p_obj)
     camera_in_view = transform(view_from_world, np.asarray(world_from_camera)[:3, 3][None])[0]
     if method == "partial":
-        pts = p_view[_farthest_point_indices(p_view, n, rng)] if len(p_view) >= n else resample(p_view, n, rng)
+        pts = thin(p_view, n, rng)
         normals = estimate_normals(pts, toward=camera_in_view)
     elif method == "symmetry":
-        full = mirror_completion(p_view)
-        pts = full[_farthest_point_indices(full, n, rng)] if len(full) >= n else resample(full, n, rng)
+        pts = thin(mirror_completion(p_view), n, rng)
         normals = estimate_normals(pts)
     elif method == "learned":
         if net is None:
