@@ -34,6 +34,11 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument("--workers", type=int, default=2, help="render worker processes")
     ap.add_argument("--render-only", action="store_true", help="render the test views and stop")
+    ap.add_argument("--run", type=Path, default=None,
+                    help="score the views of this run folder (e.g. train-completion's train-run for "
+                         "--split val) instead of rendering")
+    ap.add_argument("--split", choices=("test", "val"), default="test",
+                    help="objects scored: test (the reported table) or val (design choices)")
     ap.add_argument("--json", type=Path, default=None, help="also write the rows and summary here")
     args = ap.parse_args()
 
@@ -54,14 +59,15 @@ def main() -> None:
 
     model = args.model or default_model_path()
     recipe = json.loads(model.with_suffix(".json").read_text())
-    test = recipe["split"]["test"]
-    trained = set(recipe["split"]["train"]) | set(recipe["split"]["val"])
-    assert not trained & set(test), "test objects overlap the training/validation objects"
+    test = recipe["split"][args.split]
+    trained = set(recipe["split"]["train"]) | (set(recipe["split"]["val"]) if args.split == "test" else set())
+    assert not trained & set(test), f"{args.split} objects overlap the objects trained on"
     data = DataSettings(n_views=args.views, scenes=args.scenes)
     t = time.perf_counter()
-    run = render_data(args.work / "test-run", test, data, catalog=args.work / "catalog", ycb=args.ycb,
+    run = args.run or render_data(args.work / f"{args.split}-run", test, data, catalog=args.work / "catalog", ycb=args.ycb,
                       workers=args.workers)
-    print(f"rendered {len(test)} test objects in {time.perf_counter() - t:.0f} s", flush=True)
+    if args.run is None:
+        print(f"rendered {len(test)} {args.split} objects in {time.perf_counter() - t:.0f} s", flush=True)
     if args.render_only:
         return
     torch.set_num_threads(args.threads)
@@ -76,7 +82,7 @@ def main() -> None:
     score_samples(samples[:1], truth, net, oracle, n_points=args.points)  # warm-up (imports, first calls)
     rows = score_samples(samples, truth, net, oracle, n_points=args.points)
 
-    print(f"\ncompletion on {len(test)} test objects ({len(samples)} views), checkpoint {model} "
+    print(f"\ncompletion on {len(test)} {args.split} objects ({len(samples)} views), checkpoint {model} "
           f"(sha256 {net.sha256[:12]}), {args.points} points, torch threads {args.threads}")
     groups = [("all views", None, None), ("single-object views", "view", None),
               ("views in clutter", "scene", None), ("YCB objects", None, "ycb/"),
@@ -96,15 +102,16 @@ def main() -> None:
             print(f"{method:<10} {m['chamfer_l1_mm']:>14.2f} {m['chamfer_std']:>15.2f} {m['f_score']:>7.3f} "
                   f"{m['precision']:>10.3f} {m['recall']:>7.3f} {m['ms']:>10.1f}")
     a = summary["all views"]
-    print(f"\nlearned / partial Chamfer-L1: {a['learned']['chamfer_l1_mm'] / a['partial']['chamfer_l1_mm']:.3f}; "
-          f"learned / symmetry: {a['learned']['chamfer_l1_mm'] / a['symmetry']['chamfer_l1_mm']:.3f}")
+    for m in ("learned", "learned+view"):
+        print(f"{m} / partial Chamfer-L1: {a[m]['chamfer_l1_mm'] / a['partial']['chamfer_l1_mm']:.3f}; "
+              f"{m} / symmetry: {a[m]['chamfer_l1_mm'] / a['symmetry']['chamfer_l1_mm']:.3f}")
     per_obj = {}
     for oid in sorted(set(test)):
         per_obj[oid] = {m: float(np.mean([r["chamfer_l1_mm"] for r in rows
                                           if r["object_id"] == oid and r["method"] == m]))
-                        for m in ("partial", "symmetry", "learned", "oracle") if any(
+                        for m in ("partial", "symmetry", "learned", "learned+view", "oracle") if any(
                             r["object_id"] == oid and r["method"] == m for r in rows)}
-    print("\nper object Chamfer-L1 mm (partial / symmetry / learned / oracle):")
+    print("\nper object Chamfer-L1 mm (partial / symmetry / learned / learned+view / oracle):")
     for oid, v in per_obj.items():
         print(f"  {oid:<28} " + " / ".join(f"{x:.1f}" for x in v.values()))
     if args.json:

@@ -88,6 +88,9 @@ class CompleteConfig:
     view: int = opt(0, "view of views.h5 that partial, symmetry and learned complete from", low=0)
     model: str = opt("", "completion-net checkpoint for method learned (empty: the one shipped in the "
                          "package; `cograsp train-completion` makes another)")
+    merge_view: bool = opt(True, "learned: pool the net's points with the view's own and thin back to "
+                                 "n_points, so seen parts keep the camera's measurements (chosen on "
+                                 "validation objects, docs/perception.md)")
 
 
 @dataclass(frozen=True)

@@ -140,7 +140,8 @@ COMPLETION = FileKind(
         Dataset("normals", "f4", ("N", 3), "outward unit normals at the points", "object"),
     ),
     attrs={"method": "oracle (sampled from the mesh) | partial (the view's points) | symmetry (the view "
-                     "and its mirror image) | learned (the completion net); docs/perception.md",
+                     "and its mirror image) | learned (the completion net) | learned+view (the net's "
+                     "points pooled with the view's, complete.merge_view); docs/perception.md",
            "view": "views.h5 view completed from (-1: oracle; since cograsp/1.3)",
            "model": "completion checkpoint (learned; else empty)",
            "model_sha256": "its sha256 (learned; else empty)",

@@ -106,15 +106,25 @@ def check_partial(points: np.ndarray, object_id: str, what: str = "partial cloud
 
 def thin(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     """``n`` evenly spread rows of ``points`` (p, 3): farthest-point sampling over a random
-    subset of at most ``4 n`` of them (the FPS loop costs O(p n); a 640 x 480 view of a box has
-    ~20k points), or :func:`resample` when there are fewer than ``n``."""
+    subset of at most ``4 n`` of them (FPS costs O(p n); a 640 x 480 view of a box has ~20k
+    points), or :func:`resample` when there are fewer than ``n``. FPS runs in the ``fpsample``
+    package (bucket FPS, the train extra) when it is installed -- 2 ms against 0.3 s for the
+    NumPy loop on 4096 -> 1024 points -- else in that loop; both start from a point drawn from
+    ``rng``."""
     from cograsp.datagen.views import _farthest_point_indices
 
     if len(points) < n:
         return resample(points, n, rng)
-    if len(points) > 4 * n:
-        points = np.asarray(points)[rng.choice(len(points), size=4 * n, replace=False)]
-    return np.asarray(points)[_farthest_point_indices(np.asarray(points), n, rng)]
+    p = np.asarray(points)
+    if len(p) > 4 * n:
+        p = p[rng.choice(len(p), size=4 * n, replace=False)]
+    try:
+        import fpsample
+    except ImportError:
+        return p[_farthest_point_indices(p, n, rng)]
+    start = int(rng.integers(len(p)))
+    idx = fpsample.bucket_fps_kdline_sampling(np.ascontiguousarray(p, np.float64), n, h=5, start_idx=start)
+    return p[np.asarray(idx, np.int64)]
 
 
 def resample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -357,8 +367,6 @@ def learned_completion(net: LoadedNet, points_in_view: np.ndarray, n: int,
     net's output, the net runs on further resamplings of the partial and the union is thinned
     to ``n`` by farthest-point sampling (as it is when ``n`` is smaller).
     """
-    from cograsp.datagen.views import _farthest_point_indices
-
     rounds = int(np.ceil(n / net.net.n_output))
     batch, centres = [], []
     for _ in range(rounds):
@@ -368,20 +376,22 @@ def learned_completion(net: LoadedNet, points_in_view: np.ndarray, n: int,
     with torch.no_grad():
         fine = net.net(torch.from_numpy(np.stack(batch)))[1].numpy()
     out = np.concatenate([denormalise(f, c) for f, c in zip(fine, centres, strict=True)])
-    if len(out) != n:
-        out = out[_farthest_point_indices(out, n, rng)]
-    return out
+    return out if len(out) == n else thin(out, n, rng)
 
 
 # -- one view to PC^c ------------------------------------------------------------------------
 
 def complete_partial(method: str, points_in_object: np.ndarray, world_from_object: np.ndarray,
                      world_from_camera: np.ndarray, n: int, rng: np.random.Generator, *,
-                     object_id: str, net: LoadedNet | None = None) -> tuple[np.ndarray, np.ndarray]:
+                     object_id: str, net: LoadedNet | None = None,
+                     merge_view: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """PC^c of one partial view by ``method`` (partial | symmetry | learned).
 
     points_in_object : (p, 3) the view's points, object frame, metres; world_from_object,
-    world_from_camera : (4, 4) the object's and the camera's poses. Returns points and outward
+    world_from_camera : (4, 4) the object's and the camera's poses. ``merge_view`` (learned):
+    the net's points and the view's own (``n`` each) are pooled and thinned back to ``n`` by
+    farthest-point sampling, so seen parts keep the camera's measurements (as PoinTr adds its
+    input to its prediction). Returns points and outward
     unit normals, (n, 3) float32 each, object frame.
     """
     p_obj = check_partial(points_in_object, object_id)
@@ -399,6 +409,8 @@ def complete_partial(method: str, points_in_object: np.ndarray, world_from_objec
         if net is None:
             raise ConfigError("the learned completion needs a checkpoint (net=...)")
         pts = learned_completion(net, p_view, n, rng)
+        if merge_view:
+            pts = thin(np.concatenate([pts, thin(p_view, n, rng)]), n, rng)
         normals = estimate_normals(pts)
     else:
         raise ConfigError(f"unknown completion method {method!r} (known: {', '.join(METHODS)})")

@@ -190,7 +190,8 @@ def complete_stage(ctx: UnitContext) -> Product:
     views.h5 alone (its points and camera pose)."""
     c = ctx.cfg.complete
     rec = ObjectRecord.from_arrays(*ctx.read("object"))
-    attrs: dict[str, object] = {"method": c.method, "view": -1, "model": "", "model_sha256": ""}
+    method = "learned+view" if c.method == "learned" and c.merge_view else c.method
+    attrs: dict[str, object] = {"method": method, "view": -1, "model": "", "model_sha256": ""}
     if c.method == "oracle":
         points, normals = oracle_completion(rec, c.n_points, ctx.rng())
         return Product({"points": points, "normals": normals}, {**attrs, "normals": "mesh"})
@@ -206,7 +207,8 @@ def complete_stage(ctx: UnitContext) -> Product:
     net = load_completion_net(c.model) if c.method == "learned" else None
     points, normals = complete_partial(
         c.method, pts, arrays["world_from_object"], arrays["cameras/world_from_camera"][c.view],
-        c.n_points, ctx.rng(), object_id=f"{ctx.unit} (view {c.view})", net=net)
+        c.n_points, ctx.rng(), object_id=f"{ctx.unit} (view {c.view})", net=net,
+        merge_view=c.merge_view)
     attrs.update(view=c.view, normals="pca")
     if net is not None:
         attrs.update(model=net.path, model_sha256=net.sha256)

@@ -148,15 +148,17 @@ def test_a_tiny_overfit_net_completes_better_than_the_partial_cloud(tiny_checkpo
     net = load_completion_net(out)
     smp = samples[3]
     scores = {}
-    for method in ("partial", "learned"):
-        pts, normals = complete_partial(method, smp.points_in_object, smp.world_from_object,
+    for method in ("partial", "learned", "learned+view"):
+        pts, normals = complete_partial(method.split("+")[0], smp.points_in_object, smp.world_from_object,
                                         smp.world_from_camera, 128, np.random.default_rng(0),
-                                        object_id="synthetic/sphere", net=net)
+                                        object_id="synthetic/sphere", net=net,
+                                        merge_view=method.endswith("+view"))
         assert pts.shape == normals.shape == (128, 3) and pts.dtype == np.float32
         assert np.allclose(np.linalg.norm(normals, axis=1), 1, atol=1e-5)
         scores[method] = completion_metrics(pts, surface)
-    assert scores["learned"].chamfer_l1_mm < 0.7 * scores["partial"].chamfer_l1_mm
-    assert scores["learned"].recall > scores["partial"].recall
+    for method in ("learned", "learned+view"):
+        assert scores[method].chamfer_l1_mm < 0.7 * scores["partial"].chamfer_l1_mm
+        assert scores[method].recall > scores["partial"].recall
 
 
 def test_completion_outputs_are_in_the_object_frame():
@@ -209,7 +211,8 @@ def test_complete_command_learned_and_partial_from_a_rendered_view(tmp_path, tin
         assert res.exit_code == 0, res.output
         with h5py.File(run / "objects" / "builtin" / "box-0" / "completion.h5") as f:
             assert f["points"].shape == f["normals"].shape == (512, 3)
-            assert f.attrs["method"] == method and f.attrs["view"] == 1 and f.attrs["normals"] == "pca"
+            recorded = "learned+view" if method == "learned" else method  # complete.merge_view on
+            assert f.attrs["method"] == recorded and f.attrs["view"] == 1 and f.attrs["normals"] == "pca"
             assert (f.attrs["model_sha256"] != "") == (method == "learned")
     assert (run / "objects" / "builtin" / "box-0" / "views.h5").is_file()
     res = runner.invoke(app, ["complete", "--run", str(run), "--objects", "builtin/box-0", "--preset", "tiny",

@@ -342,7 +342,7 @@ def train_completion_net(train: Sequence[Sample], val: Sequence[Sample], truth: 
 
 # -- scoring ---------------------------------------------------------------------------------
 
-BENCH_METHODS = ("partial", "symmetry", "learned", "oracle")
+BENCH_METHODS = ("partial", "symmetry", "learned", "learned+view", "oracle")
 
 
 def score_samples(samples: Sequence[Sample], truth_dense: dict[str, np.ndarray], net: LoadedNet,
@@ -361,10 +361,10 @@ def score_samples(samples: Sequence[Sample], truth_dense: dict[str, np.ndarray],
             if method == "oracle":
                 pts = oracle[smp.object_id]
             else:
-                pts, _ = complete_partial(method, smp.points_in_object, smp.world_from_object,
+                pts, _ = complete_partial(method.split("+")[0], smp.points_in_object, smp.world_from_object,
                                           smp.world_from_camera, n_points,
                                           rng_for(seed, f"{smp.object_id}#{i}", "completion/bench"),
-                                          object_id=smp.object_id, net=net)
+                                          object_id=smp.object_id, net=net, merge_view=method.endswith("+view"))
             ms = 1000.0 * (time.perf_counter() - t)
             sc = completion_metrics(pts, truth)
             rows.append({"object_id": smp.object_id, "sample": i, "source": smp.source,
