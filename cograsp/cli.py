@@ -278,7 +278,9 @@ def train_completion(
     test_per_family: Annotated[int, typer.Option("--test-per-family", help="test instances per family "
                                                                            "(recorded, never rendered here)")] = 2,
     epochs: Annotated[int, typer.Option("--epochs", help="passes over the training views")] = 60,
-    minutes: Annotated[float, typer.Option("--minutes", help="wall-clock training budget")] = 15.0,
+    minutes: Annotated[float, typer.Option("--minutes", help="wall-clock training budget (the epochs run "
+                                                           "depend on the machine's speed; the JSON "
+                                                           "records them)")] = 14.0,
     scenes: Annotated[int, typer.Option("--scenes", help="cluttered scenes rendered for training")] = 24,
     threads: Annotated[int, typer.Option("--threads", help="torch threads while training (at most 2 on a "
                                                            "shared 2-core machine; 1 measured 6x faster under load)")] = 1,
@@ -287,7 +289,8 @@ def train_completion(
 ) -> None:
     """Train the completion net on rendered partial views (single objects and cluttered
     scenes) of procedural instances (seeds from 1000) and YCB scans, split by object. The
-    shipped net is `cograsp train-completion --ycb DIR --out training/data/completion_net.pt`."""
+    shipped net is `cograsp train-completion --ycb DIR --out training/data/completion_net.pt`
+    (the defaults; its JSON records the command, the split, the epochs run and the times)."""
     from cograsp.datasets.catalog import catalog_root
     from cograsp.training.completion import DataSettings, TrainSettings, train_from_scratch
 

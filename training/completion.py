@@ -225,7 +225,7 @@ class TrainSettings:
     n_input: int = 256  # partial points per view fed to the net
     n_target: int = 1024  # surface points per target (the fine output's loss)
     n_coarse_target: int = 256  # of those, the first ones score the coarse output
-    max_minutes: float = 15.0  # wall-clock budget; the schedule follows whichever ends first
+    max_minutes: float = 14.0  # wall-clock budget; the schedule follows whichever ends first
     threads: int = 1  # torch threads (2 were 6x slower per step on the shared 2-core machine)
     seed: int = 0
     net: dict[str, Any] = field(default_factory=dict)  # CompletionNet kwargs (empty: defaults)
