@@ -629,8 +629,13 @@ def _build_can(p: dict[str, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     r, h, lid, bevel = p["radius"], p["height"], p["lid_height"], p["bottom_bevel"]
     r_lid = r - p["lid_inset"]
     asm = _Assembly("can")
-    body = np.array([(0, 0), (r - bevel, 0), (r, bevel), (r, h - lid), (0, h - lid)])
-    asm.add("body", _revolve(body, segments=64))
+    # the base (bottom and its bevel) and the side wall, where a person holds a can: two
+    # revolves with the same segments that overlap by 0.5 mm on the same cylinder, so their
+    # faces there are coplanar and merge (touching at one ring instead leaves slivers)
+    base = np.array([(0, 0), (r - bevel, 0), (r, bevel), (r, bevel + 0.001), (0, bevel + 0.001)])
+    asm.add("base", _revolve(base, segments=64))
+    wall = np.array([(0, bevel + 0.0005), (r, bevel + 0.0005), (r, h - lid), (0, h - lid)])
+    asm.add("wall", _revolve(wall, segments=64))
     asm.add("lid", _rod((0, 0, h - lid - _OVERLAP), (0, 0, h), r_lid, r_lid, 64))
     # the recessed lid panel inside the seam
     recess = _rod((0, 0, h - 0.6 * lid), (0, 0, h + 0.01), r_lid - 0.003, r_lid - 0.003, 64)
@@ -885,8 +890,8 @@ FAMILIES: dict[str, FamilySpec] = {
         FamilySpec(
             "can",
             "household",
-            ("body", "lid"),
-            (),
+            ("wall", "base", "lid"),
+            ("wall",),
             {
                 "radius": (0.025, 0.045),
                 "height": (0.06, 0.16),
