@@ -52,6 +52,10 @@ class Stage:
     plan: str | None = None
     # where what it reads depends on the config: "module:function", fn(cfg) -> kinds (else reads)
     reads_for: str | None = None
+    # what else the output depends on, beyond its config and input files: "module:function",
+    # fn(cfg) -> str (e.g. the sha256 of the model file it loads); part of the config hash, so a
+    # retrained or upgraded model makes the stage's files stale
+    fingerprint: str | None = None
 
     def reads_of(self, cfg: Config | None) -> tuple[str, ...]:
         """The file kinds this stage reads under ``cfg`` (``reads`` without a config)."""
@@ -131,9 +135,33 @@ class UnitContext:
 
 
 def config_hash(cfg: Config, stage: Stage, members: tuple[str, ...] = ()) -> str:
-    blob = json.dumps({"sections": cfg.hash_of(*stage.sections), "seed": cfg.run.seed,
-                       "members": list(members)}, sort_keys=True)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+    parts: dict[str, Any] = {"sections": cfg.hash_of(*stage.sections), "seed": cfg.run.seed,
+                             "members": list(members)}
+    if stage.fingerprint is not None:  # only then, so other stages' hashes stay as they were
+        parts["fingerprint"] = _import(stage.fingerprint)(cfg)
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def model_fingerprint(configured: str, shipped: str) -> str:
+    """A stage ``fingerprint`` for the model file it loads: the sha256 of ``configured`` (empty:
+    the checkpoint ``shipped`` in ``cograsp/training/data``), cached per process by (path,
+    size, mtime); ``missing:<path>`` when there is none (the stage itself then says so)."""
+    from importlib import resources
+
+    path = Path(configured) if configured else Path(
+        str(resources.files("cograsp.training").joinpath("data", shipped)))
+    if not path.is_file():
+        return f"missing:{path}"
+    st = path.stat()
+    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _FINGERPRINTS:
+        from cograsp.store import sha256_file
+
+        _FINGERPRINTS[key] = sha256_file(path)
+    return _FINGERPRINTS[key]
+
+
+_FINGERPRINTS: dict[tuple[str, int, int], str] = {}
 
 
 def execute(task: Task) -> Entry:

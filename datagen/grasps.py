@@ -219,8 +219,16 @@ def hold_hands(rec: ObjectRecord, model, arrays: dict, keep_held: bool):
     return arrays, attrs, hold.seconds
 
 
+def region_fingerprint(cfg) -> str:
+    """The predictor the human-region stage loads, by content (a retrained or upgraded
+    checkpoint at the same path makes region.h5 stale)."""
+    from cograsp.stages import model_fingerprint
+
+    return model_fingerprint(cfg.region.model, "region_net.pt")
+
+
 register(Stage(name="human-region", kind="region", sections=("region",), reads=("object", "completion"),
-               compute="cograsp.datagen.grasps:region_stage",
+               compute="cograsp.datagen.grasps:region_stage", fingerprint="cograsp.datagen.grasps:region_fingerprint",
                help="predicted human grasp region: where a person would hold the object (no annotation used)"))
 register(Stage(name="hand-grasps", kind="hands", sections=("hands",), reads=("object", "region"),
                compute="cograsp.datagen.grasps:hands_stage",

@@ -227,8 +227,15 @@ register(Stage(name="scenes", kind="scene", sections=("render",), reads=("object
                compute="cograsp.datagen.views:scene_stage", unit="scene",
                plan="cograsp.datagen.views:plan_scenes",
                help="cluttered scenes: objects dropped on a table, settled and rendered"))
+def complete_fingerprint(cfg: Config) -> str:
+    """The completion net the learned method loads, by content ("" for the other methods)."""
+    from cograsp.stages import model_fingerprint
+
+    return model_fingerprint(cfg.complete.model, "completion_net.pt") if cfg.complete.method == "learned" else ""
+
+
 register(Stage(name="complete", kind="completion", sections=("complete",), reads=("object",),
-               compute="cograsp.datagen.views:complete_stage",
+               compute="cograsp.datagen.views:complete_stage", fingerprint="cograsp.datagen.views:complete_fingerprint",
                reads_for="cograsp.datagen.views:complete_reads",
                help="completed clouds PC^c (oracle: sampled from the mesh; partial, symmetry or "
                     "learned: from one partial view)"))

@@ -190,3 +190,30 @@ def test_regions_evaluate_scores_unseen_ycb_objects_and_refuses_seen_ones(ycb_ro
     res = CliRunner().invoke(app, ["regions", "evaluate", "--ycb", str(ycb_root), "--out", str(tmp_path / "s"),
                                    "--objects", "032_knife", "--model", str(tmp_path / "k.pt")])
     assert res.exit_code != 0 and "trained or validated on 032_knife" in res.output
+
+
+def test_a_changed_model_file_makes_the_model_stages_stale(tmp_path):
+    """The human-region and learned-complete stages load a model file: its content is part of
+    their config hash, so a retrained checkpoint at the same path recomputes their files."""
+    import hashlib
+
+    from cograsp.config import build_config
+    from cograsp.stages import STAGES, config_hash, load_stages, model_fingerprint
+
+    load_stages()
+    model = tmp_path / "net.pt"
+    model.write_bytes(b"first")
+    assert model_fingerprint(str(model), "unused") == hashlib.sha256(b"first").hexdigest()
+    assert model_fingerprint(str(tmp_path / "none.pt"), "unused").startswith("missing:")
+    cfg = build_config(explicit={"region": {"model": str(model)},
+                                 "complete": {"method": "learned", "model": str(model)}})
+    before = {name: config_hash(cfg, STAGES[name]) for name in ("human-region", "complete", "render")}
+    model.write_bytes(b"second, retrained")
+    after = {name: config_hash(cfg, STAGES[name]) for name in before}
+    assert after["human-region"] != before["human-region"] and after["complete"] != before["complete"]
+    assert after["render"] == before["render"]  # stages without a model file are unaffected
+    # the oracle completion reads no model: its hash does not follow the file
+    oracle = build_config(base=cfg, explicit={"complete": {"method": "oracle"}})
+    h = config_hash(oracle, STAGES["complete"])
+    model.write_bytes(b"third")
+    assert config_hash(oracle, STAGES["complete"]) == h
