@@ -39,6 +39,7 @@ from cograsp.datagen.physics import (
     LATERAL_FRICTION,
     SOLVER_ITERATIONS,
     TIME_STEP_S,
+    BulletSession,
     SimObject,
     create_object_body,
 )
@@ -160,7 +161,7 @@ def hand_pieces(vertices: np.ndarray, bones: np.ndarray) -> list[np.ndarray]:
     return pieces
 
 
-class HoldSim:
+class HoldSim(BulletSession):
     """A PyBullet DIRECT client with one free object at the origin of its object frame;
     :meth:`run` tests one hand (fixed pieces added, six runs, pieces removed).
 
@@ -181,17 +182,6 @@ class HoldSim:
             deterministicOverlappingPairs=1,
         )
         self.object, self.object_from_com = create_object_body(c, sim_object, np.eye(4))
-
-    def close(self) -> None:
-        if self.client is not None:
-            self.client.disconnect()
-            self.client = None
-
-    def __enter__(self) -> HoldSim:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def _add_hand(self, pieces: list[np.ndarray]) -> list[int]:
         c, p = self.client, self._p

@@ -26,6 +26,24 @@ LATERAL_FRICTION = 1.0  # gripper links, hand and object; Bullet multiplies the 
 CYLINDER_SIDES = 32  # sides of the convex prism that stands for a primitive cylinder
 
 
+class BulletSession:
+    """Owns one PyBullet client (``self.client``, set by the subclass): ``close()`` disconnects
+    it once, and the object is a context manager that closes it on exit."""
+
+    client = None
+
+    def close(self) -> None:
+        if self.client is not None:
+            self.client.disconnect()
+            self.client = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 @dataclass(frozen=True)
 class SimObject:
     """A rigid object for the dynamics, in its object frame (metres, kilograms).

@@ -43,6 +43,7 @@ from cograsp.datagen.physics import (  # noqa: F401  (re-exported: labelers.pick
     LATERAL_FRICTION,
     SOLVER_ITERATIONS,
     TIME_STEP_S,
+    BulletSession,
     SimObject,
     create_object_body,
     write_hulls_obj,
@@ -214,7 +215,7 @@ def pick_trajectory(world_from_base: np.ndarray, pad_mid_world: np.ndarray) -> d
     }
 
 
-class GripperSim:
+class GripperSim(BulletSession):
     """A PyBullet DIRECT client with the free-floating airo 2F-85, the table (and an optional
     post) and one object; :meth:`simulate` runs one pick from the same saved start state.
 
@@ -325,17 +326,6 @@ class GripperSim:
 
     def _create_object(self, obj: SimObject, world_from_object: np.ndarray):
         return create_object_body(self.client, obj, world_from_object)
-
-    def close(self) -> None:
-        if self.client is not None:
-            self.client.disconnect()
-            self.client = None
-
-    def __enter__(self) -> GripperSim:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     # -- state ------------------------------------------------------------------------------
     def object_pose(self) -> np.ndarray:

@@ -48,6 +48,7 @@ import numpy as np
 from scipy.spatial import ConvexHull
 
 from cograsp.datagen.gripper import KinematicTree, load_gripper, parse_urdf
+from cograsp.datagen.physics import BulletSession
 from cograsp.errors import ConfigError, DataError
 from cograsp.extras import require, silence_native_output
 
@@ -294,7 +295,7 @@ def approach_path(
     return out
 
 
-class ArmScene:
+class ArmScene(BulletSession):
     """A kinematic-only PyBullet DIRECT client with the UR5e, the airo 2F-85, the table top
     and (optionally) a human hand; :meth:`check_path` answers reachability and collisions.
 
@@ -341,17 +342,6 @@ class ArmScene:
         self._hulls = self._link_hulls()
 
     # -- bookkeeping ----------------------------------------------------------------------
-    def close(self) -> None:
-        if self.client is not None:
-            self.client.disconnect()
-            self.client = None
-
-    def __enter__(self) -> ArmScene:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
     def _link_hulls(self) -> dict[tuple[str, str], LinkHull]:
         """Every arm and gripper link's convex collision hull in the link frame: half-space
         equations and a bounding sphere (for the hand-vertices-inside test)."""
