@@ -25,11 +25,14 @@ N_POINTS = 1024  # cloud size given to the predictor (the completion stage's def
 TARGET_AUROC, TARGET_IOU = 0.85, 0.5  # issue 16's targets on test objects with a holding part
 # The built-in family each mirror object is a kind of (docs/procedural.md cites these scans as
 # the families' references); None: no family with a holding part covers it (the procedural
-# can and bowl are "anywhere", there is no clamp family). For reading the table only.
+# bowl is "anywhere"; the potted-meat tin is a can, though not a round one). For reading the
+# table only.
 YCB_FAMILY = {
+    "002_master_chef_can": "can", "005_tomato_soup_can": "can", "010_potted_meat_can": "can",
     "011_banana": "banana", "021_bleach_cleanser": "bottle", "025_mug": "mug", "030_fork": "fork",
     "031_spoon": "spoon", "032_knife": "knife", "035_power_drill": "drill", "037_scissors": "scissors",
-    "043_phillips_screwdriver": "screwdriver",
+    "043_phillips_screwdriver": "screwdriver", "049_small_clamp": "clamp", "050_medium_clamp": "clamp",
+    "051_large_clamp": "clamp",
 }
 
 
@@ -119,7 +122,8 @@ def _markdown(result: dict[str, Any]) -> str:
     lines += ["", f"Mean over the {n} objects with a holding part: AUROC {s['mean_auroc']:.3f} (target ≥ "
               f"{TARGET_AUROC}), IoU {s['mean_iou']:.3f} (target ≥ {TARGET_IOU}). The {n_cov} whose kind a "
               f"training family covers: AUROC {s['covered_auroc']:.3f}, IoU {s['covered_iou']:.3f}; the "
-              f"{n - n_cov} others: AUROC {s['uncovered_auroc']:.3f}, IoU {s['uncovered_iou']:.3f}."]
+              f"{n - n_cov} other{'s' if n - n_cov != 1 else ''}: AUROC {s['uncovered_auroc']:.3f}, "
+              f"IoU {s['uncovered_iou']:.3f}."]
     return "\n".join(lines) + "\n"
 
 
