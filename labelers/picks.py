@@ -515,6 +515,10 @@ def region_clear(
 # ---------------------------------------------------------------------------------------------
 # Results
 # ---------------------------------------------------------------------------------------------
+# per-trial arrays of a check: where the object and the robot were put and which hand was there
+TRIAL_ARRAYS = ("object_yaw", "object_offset", "base_distance", "base_azimuth", "hand_index")
+
+
 @dataclass(frozen=True)
 class PickResults:
     """Pick-check outcomes of one object: m grasps x T trials (``picks.h5``).
@@ -594,25 +598,8 @@ class PickResults:
         "world_from_robot",
         "base_from_tool0",
     )
-    # arrays whose first axis is the grasp (the others are per trial)
-    _PER_GRASP = (
-        "reachable",
-        "table_free",
-        "hand_contact",
-        "region_clear",
-        "region_free",
-        "simulated",
-        "stable",
-        "slip_mm",
-        "displacement_mm",
-        "lift_m",
-        "failure",
-        "joints",
-        "poses",
-        "openings",
-        "object_from_tool0",
-        "base_from_tool0",
-    )
+    # arrays whose first axis is the grasp: all but the trials' placements and hands
+    _PER_GRASP = tuple(n for n in _ARRAYS if n not in (*TRIAL_ARRAYS, "world_from_robot"))
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -1256,8 +1243,6 @@ def write_table2(
     js.write_text(json.dumps(doc, indent=2, default=float) + "\n")
     return md, js
 
-
-TRIAL_ARRAYS = ("object_yaw", "object_offset", "base_distance", "base_azimuth", "hand_index")
 
 
 def same_trials(a: PickResults, b: PickResults) -> bool:
