@@ -7,6 +7,7 @@ adds debug logs and the tracebacks of failed objects.
 from __future__ import annotations
 
 import functools
+import json
 import logging
 import os
 import shlex
@@ -698,6 +699,123 @@ def select(
     objects = _objects_in_run(run, objects, "robot", "cograsp robot-grasps")
     _stage_command(["select"], run, objects, preset, config, set_, force, executor, workers,
                    fail_fast, seed, explicit)
+
+
+@app.command()
+@handle_errors
+def infer(
+    out_dir: Annotated[Path, typer.Option("--out", help="folder for inference.h5 and grasps.json")],
+    depth: Annotated[Path | None, typer.Option(
+        "--depth", help="depth image: 16-bit PNG in millimetres or .npy in metres (0 = no measurement)")] = None,
+    intrinsics: Annotated[Path | None, typer.Option(
+        "--intrinsics", help="JSON with fx, fy, cx, cy, width, height (pixels)")] = None,
+    mask: Annotated[Path | None, typer.Option(
+        "--mask", help="instance mask, PNG or .npy of integer ids, the depth image's size")] = None,
+    instance: Annotated[str | None, typer.Option(
+        "--instance", help="id of the object in the mask (default: the only non-zero id); with "
+                           "--scene a segmentation key (1, 2 ...) or an object id of the scene")] = None,
+    camera_from_base: Annotated[Path | None, typer.Option(
+        "--camera-from-base", help="JSON 4x4 (or .npy): the robot base in the camera frame, metres; "
+                                   "gives the up axis and base-frame poses")] = None,
+    scene: Annotated[Path | None, typer.Option(
+        "--scene", help="instead of files: a rendered scene, RUN/scenes/ID (its world is the base frame)")] = None,
+    view: Annotated[int, typer.Option("--view", help="with --scene: the view to use")] = 0,
+    checkpoint: Annotated[Path | None, typer.Option(
+        "--checkpoint", help="pruning net (.pt) or a run folder (its training/checkpoints/best.pt); "
+                             "default with --scene: the scene's run")] = None,
+    robot_grasps: Annotated[int, typer.Option("--robot-grasps", help="robot candidates sampled (m)")] = 200,
+    hands: Annotated[int, typer.Option("--hands", help="predicted human grasps the candidates are scored against")] = 4,
+    top: Annotated[int, typer.Option("--top", help="ranked grasps printed and drawn")] = 5,
+    seed: Annotated[int, typer.Option("--seed", help="seed of every random draw")] = 0,
+    config: ConfigOpt = None, set_: SetOpt = None,
+    rerun: Annotated[str | None, typer.Option(
+        "--rerun", help="show the result in Rerun: spawn | connect[:ADDR] | save:FILE")] = None,
+) -> None:
+    """Human-aware robot grasps from one depth frame, no mesh: lift the masked pixels, find the
+    table, complete the shape (learned), predict where a person holds it and their hands,
+    sample 2F-85 grasps on the completed cloud (collision-checked against it, the table and
+    the clutter), and rank them with the pruning net. Writes OUT/inference.h5 (every
+    candidate, in object, camera and base frames) and OUT/grasps.json (the ranking).
+
+    Settings come from the pipeline's config sections (complete, region, robot, hands,
+    select): --config / --set as for a run (docs/perception.md)."""
+    from cograsp.infer import (
+        STEPS,
+        CameraFrame,
+        infer_frame,
+        load_depth,
+        load_intrinsics,
+        load_mask,
+        load_transform,
+        object_mask,
+        scene_frame,
+    )
+
+    files = [depth, intrinsics, mask]
+    if scene is not None:
+        if any(f is not None for f in files):
+            raise CograspError("--scene replaces --depth, --intrinsics and --mask: give one or the other")
+        if instance is None:
+            raise CograspError("--scene needs --instance (a segmentation key 1, 2 ... or an object id)")
+        frame = scene_frame(scene, view, instance)
+        if camera_from_base is not None:
+            frame = CameraFrame(frame.depth, frame.intrinsics, frame.mask,
+                                load_transform(camera_from_base), frame.source)
+        if checkpoint is None:
+            checkpoint = (scene if scene.is_dir() else scene.parent).parent.parent
+    else:
+        missing = [n for n, f in zip(("--depth", "--intrinsics", "--mask"), files, strict=True) if f is None]
+        if missing:
+            raise CograspError(f"missing {', '.join(missing)} (or use --scene RUN/scenes/ID)")
+        if checkpoint is None:
+            raise CograspError("--checkpoint is needed: a pruning net (.pt) or a run folder "
+                               "(`cograsp pipeline` trains one)")
+        try:
+            key = None if instance is None else int(instance)
+        except ValueError:
+            raise CograspError(f"--instance {instance!r}: the id of the object in the mask, an integer") from None
+        frame = CameraFrame(load_depth(depth), load_intrinsics(intrinsics),
+                            object_mask(load_mask(mask), key),
+                            None if camera_from_base is None else load_transform(camera_from_base),
+                            source=f"{depth} (mask {mask}, instance {key if key is not None else 'non-zero'})")
+    if checkpoint.is_dir():
+        ckpt = _default_checkpoint(checkpoint)
+        if ckpt.suffix == ".json":
+            raise CograspError(f"{checkpoint}: trained by cross-validation; name one fold's checkpoint "
+                               "with --checkpoint (a net that never saw the object)")
+        checkpoint = ckpt
+    explicit = {"robot": {"num": robot_grasps}}
+    cfg = build_config(preset=None, file=config, sets=set_, explicit=explicit)
+    with _progress() as progress:
+        task = progress.add_task("infer", total=len(STEPS))
+
+        def step(name: str) -> None:  # called as each step starts
+            progress.update(task, description=f"infer: {name}", completed=STEPS.index(name))
+
+        result = infer_frame(frame, checkpoint=checkpoint, cfg=cfg, n_hands=hands, seed=seed, progress=step)
+        progress.update(task, description="infer: done", completed=len(STEPS))
+    h5, js = result.write(out_dir, config_json=json.dumps(cfg.to_dict(), default=str), seed=seed)
+    if rerun not in (None, "none"):
+        from cograsp.viz import rerun_log as rl
+        from cograsp.viz.sink import RerunSink
+        from cograsp.viz.view import infer_blueprint
+
+        with RerunSink.from_option(rerun, blueprint=infer_blueprint()) as sink:
+            rl.log_inference(sink.recording, result, top=top)
+    if not _state["quiet"]:
+        table = Table(title=f"{len(result.ranking)} ranked of {len(result.robot.poses)} candidates "
+                            f"({result.info['n_hands']} predicted hands, completion {result.info['completion']})",
+                      show_edge=False)
+        for col in ("rank", "c_hat", "quality", "width mm", "position in camera (m)"):
+            table.add_column(col, justify="right")
+        cam = result.poses("camera")
+        for rec in result.ranked()[:top]:
+            j = rec["candidate"]
+            table.add_row(str(rec["rank"]), f"{rec['c_hat']:.3f}", f"{rec['quality']:.4f}",
+                          f"{1000 * rec['width_m']:.1f}", " ".join(f"{v:+.3f}" for v in cam[j][:3, 3]))
+        out.print(table)
+        out.print(" ".join(f"{k.removesuffix('_s')} {v:.2f} s" for k, v in result.timings.items()))
+        out.print(f"wrote {h5} and {js}")
 
 
 evaluate_app = typer.Typer(help="Paper-style tables: Table 1 (S_a, S_d, S_n) and Table 2 (pick checks).",

@@ -11,9 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 SCHEMA_MAJOR = 1
-SCHEMA_MINOR = 3  # 1.1: hands.h5 object_in_hand_mm (two-way penetration); 1.2: region.h5;
+SCHEMA_MINOR = 4  # 1.1: hands.h5 object_in_hand_mm (two-way penetration); 1.2: region.h5;
 # 1.3: hands.h5 held (hold test); completion.h5 view, model, model_sha256, normals (completion
-# methods other than oracle)
+# methods other than oracle); 1.4: inference.h5 (cograsp infer)
 SCHEMA = f"cograsp/{SCHEMA_MAJOR}.{SCHEMA_MINOR}"
 
 # Root attributes every file carries (DESIGN.md "Data").
@@ -273,7 +273,45 @@ REGION = FileKind(
            "iou": "area-weighted IoU of predicted and annotated region (NaN: no annotated region)"},
 )
 
-CORE_KINDS = (OBJECT, VIEWS, SCENE, COMPLETION, REGION, ROBOT, HANDS, LABELS, SELECTION)
+INFERENCE = FileKind(
+    kind="inference",
+    filename="inference.h5",
+    stage="infer",
+    doc="`cograsp infer` on one camera frame: the object's observed and completed clouds, the predicted "
+        "human region and hands, every robot candidate with its pruning-net score, and the ranking. "
+        "The object frame is table-aligned (origin on the table under the object, z up, x the "
+        "horizontal part of the optical axis): a robot does not know an object's canonical frame.",
+    datasets=(
+        Dataset("camera_from_object", "f8", (4, 4), "the object frame in the camera frame", "camera<-object"),
+        Dataset("base_from_object", "f8", (4, 4), "the object frame in the robot base frame (camera_from_base "
+                "given)", "base<-object", optional=True),
+        Dataset("partial", "f4", ("p", 3), "the object's observed points (masked depth pixels)", "object"),
+        Dataset("obstacles", "f4", ("o", 3), "scene points near the object that are not table: clutter the "
+                "gripper must not hit", "object"),
+        Dataset("completion/points", "f4", ("N", 3), "the completed cloud PC^c", "object"),
+        Dataset("completion/normals", "f4", ("N", 3), "its outward unit normals (PCA estimate)", "object"),
+        Dataset("completion/region_prob", "f4", ("N",), "predicted probability that a person holds each point"),
+        Dataset("completion/region", "b1", ("N",), "points that steered the hands (at or above the threshold)"),
+        Dataset("robot/poses", "f8", ("M", 4, 4), "every robot candidate", "object<-gripper"),
+        Dataset("robot/poses_in_camera", "f8", ("M", 4, 4), "the same poses", "camera<-gripper"),
+        Dataset("robot/poses_in_base", "f8", ("M", 4, 4), "the same poses (camera_from_base given)",
+                "base<-gripper", optional=True),
+        Dataset("robot/openings", "f8", ("M",), "gripper opening at the grasp, metres"),
+        Dataset("robot/widths", "f8", ("M",), "object width between the contacts, metres"),
+        Dataset("robot/quality", "f8", ("M",), "robot-only quality (Ferrari-Canny epsilon)"),
+        Dataset("robot/scores", "f4", ("M",), "pruning-net score c-hat, aggregated over the hands"),
+        Dataset("robot/pair_scores", "f4", ("M", "H"), "c-hat of every (candidate, hand) pair"),
+        Dataset("robot/ranking", "i8", ("R",), "candidate rows, best first (those the quality gate admits)"),
+        Dataset("hands/vertices", "f4", ("H", "V", 3), "the predicted human grasps' hand surfaces", "object"),
+        Dataset("hands/faces", "i8", ("Fh", 3), "hand triangles"),
+        Dataset("hands/approach", "f4", ("H", 3), "a_h, out of the palm", "object"),
+    ),
+    attrs={"info": "JSON: source, checkpoint and its sha256, completion and region models, the table fit, "
+                   "outcomes and counts, frames", "timings": "JSON: seconds per step",
+           "gripper_id": "gripper description id"},
+)
+
+CORE_KINDS = (OBJECT, VIEWS, SCENE, COMPLETION, REGION, ROBOT, HANDS, LABELS, SELECTION, INFERENCE)
 KINDS: dict[str, FileKind] = {k.kind: k for k in CORE_KINDS}
 
 

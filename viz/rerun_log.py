@@ -888,3 +888,49 @@ def log_scalar(rec: rr.RecordingStream, path: str, value: float, step: int) -> N
     rr_mod = _rr()
     rec.set_time(TIMELINE_STEP, sequence=int(step))
     _log(rec, f"{METRICS}/{path.strip('/')}", rr_mod.Scalars([float(value)]))
+
+
+INFER = "world/infer"  # `cograsp infer`: one camera frame, in its table-aligned object frame
+INFER_TEXT = "pairs/infer"
+INFER_TOP = 10  # ranked grasps drawn by default
+
+
+def log_inference(rec: rr.RecordingStream, inference: Any, *, top: int = INFER_TOP) -> int:
+    """One :class:`~cograsp.infer.Inference` over the usual tree, in its object frame (table
+    top at z = 0): the camera with its depth image, the observed points (blue), the clutter
+    (grey), the completed cloud coloured by the predicted probability that a person holds it
+    (:func:`prob_colors`), the predicted hands, and the ``top`` ranked robot grasps coloured
+    by ĉ (red → green); a text panel lists the ranking. Returns the grasps drawn."""
+    rr_mod = _rr()
+    inf = inference
+    object_from_camera = np.linalg.inv(np.asarray(inf.camera_from_object, np.float64))
+    _log(rec, f"{INFER}/camera", transform(rr_mod, object_from_camera))
+    depth = inf.depth
+    if depth is not None and inf.intrinsics is not None:
+        k_matrix = inf.intrinsics.matrix()
+        height, width = np.asarray(depth).shape
+        # OpenCV camera (x right, y down, z forward) = Rerun's RDF
+        _log(rec, f"{INFER}/camera/image", rr_mod.Pinhole(
+            image_from_camera=np.asarray(k_matrix), resolution=[width, height],
+            camera_xyz=rr_mod.ViewCoordinates.RDF, image_plane_distance=0.05))
+        _log(rec, f"{INFER}/camera/image/depth", rr_mod.DepthImage(np.asarray(depth, np.float32), meter=1.0))
+    _log(rec, f"{INFER}/partial", rr_mod.Points3D(inf.partial, radii=CLOUD_POINT_RADIUS_M, colors=(30, 136, 229)))
+    if len(inf.obstacles):
+        _log(rec, f"{INFER}/obstacles", rr_mod.Points3D(inf.obstacles, radii=CLOUD_POINT_RADIUS_M,
+                                                         colors=(140, 140, 140)))
+    _log(rec, f"{INFER}/completion", rr_mod.Points3D(
+        inf.points, radii=1.5 * CLOUD_POINT_RADIUS_M, colors=prob_colors(inf.region_prob)))
+    log_hands(rec, {"vertices": inf.hands.vertices, "faces": inf.hand_faces, "approach": inf.hands.approach})
+    rows = np.asarray(inf.ranking[:top], np.int64)
+    robot = {"poses": np.asarray(inf.robot.poses)[rows], "openings": np.asarray(inf.robot.openings)[rows],
+             "quality": np.asarray(inf.robot.quality)[rows]}
+    drawn = log_robot_grasps(rec, robot, inf.gripper, share=np.asarray(inf.scores)[rows]) if len(rows) else 0
+    lines = [f"### infer: {inf.info.get('source') or 'camera frame'}", "",
+             f"{len(inf.robot.poses)} candidates, {len(inf.hands.vertices)} predicted hands, "
+             f"completion {inf.info.get('completion')}, table by {inf.info['table']['method']}", "",
+             "| rank | candidate | ĉ | quality | width (mm) |", "|---|---|---|---|---|"]
+    for rank, j in enumerate(rows):
+        lines.append(f"| {rank} | {j} | {inf.scores[j]:.3f} | {inf.robot.quality[j]:.4f} | "
+                     f"{1000 * inf.robot.widths[j]:.1f} |")
+    _log(rec, INFER_TEXT, rr_mod.TextDocument("\n".join(lines), media_type="text/markdown"))
+    return drawn

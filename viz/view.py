@@ -360,6 +360,33 @@ def default_blueprint(
     )
 
 
+def infer_blueprint() -> Any:
+    """`cograsp infer`: left, the 3-D scene in the inference's object frame (tabs: everything;
+    the ranked grasps with the hands; the predicted human region on the completed cloud); right,
+    the ranking and the depth image."""
+    rrb = require("rerun.blueprint", extra="viz")
+
+    def view(name: str, *hidden: str) -> Any:
+        return rrb.Spatial3DView(
+            name=name, origin=rl.WORLD,
+            contents=["+ $origin/**", *[f"- {path}/**" for path in hidden]],
+            eye_controls=rrb.EyeControls3D(position=EYE_POSITION, look_target=EYE_TARGET,
+                                           eye_up=(0.0, 0.0, 1.0)))
+
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Tabs(view("scene"), view("grasps and hands", f"{rl.INFER}/completion", f"{rl.INFER}/camera"),
+                     view("predicted region", rl.GRASPS, f"{rl.INFER}/partial", f"{rl.INFER}/camera")),
+            rrb.Vertical(rrb.TextDocumentView(name="ranking", origin=rl.INFER_TEXT),
+                         rrb.Spatial2DView(name="depth", origin=f"{rl.INFER}/camera/image"),
+                         row_shares=[3, 2]),
+            column_shares=[3, 2],
+        ),
+        _panel(rrb.BlueprintPanel, False),
+        _panel(rrb.SelectionPanel, False),
+    )
+
+
 def _panel(cls: Any, expanded: bool, **options: Any) -> Any:
     """A blueprint panel, expanded or collapsed, across rerun-sdk versions: up to 0.44 a panel
     takes ``expanded`` (and the time panel ``play_state``); from 0.45 it takes ``state``, and
