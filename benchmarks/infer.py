@@ -1,0 +1,76 @@
+"""Speed of `cograsp infer`, step by step, on the rendered cluttered scenes of a run.
+
+    python benchmarks/infer.py --run runs/demo [--views 1] [--robot-grasps 200] [--hands 4]
+
+For every scene of the run (``RUN/scenes/*``; the main job renders two at 640 x 480), its first
+``--views`` views and every object of the scene with at least ``--min-pixels`` visible pixels,
+it runs :func:`cograsp.infer.infer_frame` with the run's pruning net (``RUN/training/
+checkpoints/best.pt``) at the issue's setting (m = 200 robot candidates, 4 hands) and prints
+seconds per step (table fit, completion, region, hands, robot grasps, scoring), the total, the
+candidates and ranked grasps found, and how far the table-aligned frame's up axis is from the
+scene's (degrees). Medians over all frames come last, beside the 5 s target. Timings are wall
+clock on this machine as it is (torch's default threads); run it on a quiet machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+from pathlib import Path
+
+import numpy as np
+
+from cograsp.config import build_config
+from cograsp.infer import infer_frame, scene_frame
+from cograsp.store import read_file
+
+TARGET_S = 5.0
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--run", type=Path, required=True, help="a run with scenes and a trained net")
+    parser.add_argument("--views", type=int, default=1, help="views per scene")
+    parser.add_argument("--robot-grasps", type=int, default=200)
+    parser.add_argument("--hands", type=int, default=4)
+    parser.add_argument("--min-pixels", type=int, default=300, help="skip objects seen by fewer pixels")
+    parser.add_argument("--json", type=Path, help="write every row here")
+    args = parser.parse_args()
+    ckpt = args.run / "training" / "checkpoints" / "best.pt"
+    scenes = sorted(p for p in (args.run / "scenes").iterdir() if (p / "scene.h5").is_file())
+    if not scenes:
+        raise SystemExit(f"{args.run}: no rendered scenes (run the pipeline with render.scenes > 0)")
+    cfg = build_config(explicit={"robot": {"num": args.robot_grasps}})  # as `cograsp infer` does
+    steps = ("table_s", "complete_s", "region_s", "hands_s", "robot_s", "score_s", "total_s")
+    print(f"{'frame':44s} " + " ".join(f"{s.removesuffix('_s'):>8s}" for s in steps)
+          + f" {'cand':>5s} {'ranked':>6s} {'up err':>7s}")
+    rows = []
+    for scene in scenes:
+        arrays, attrs = read_file(scene / "scene.h5", "scene")
+        ids = json.loads(attrs["object_ids"])
+        for view in range(min(args.views, len(arrays["depth"]))):
+            for key in range(1, len(ids) + 1):
+                if int((arrays["segmentation"][view] == key).sum()) < args.min_pixels:
+                    continue
+                frame = scene_frame(scene, view, key)
+                inf = infer_frame(frame, checkpoint=ckpt, cfg=cfg, n_hands=args.hands, seed=key)
+                up_true = frame.camera_from_base[:3, 2]
+                up_err = float(np.degrees(np.arccos(np.clip(inf.camera_from_object[:3, 2] @ up_true, -1, 1))))
+                row = {"frame": f"{scene.name} v{view} {ids[key - 1]}", **inf.timings,
+                       "candidates": len(inf.robot.poses), "ranked": len(inf.ranking), "up_err_deg": up_err}
+                rows.append(row)
+                print(f"{row['frame']:44s} " + " ".join(f"{row[s]:8.2f}" for s in steps)
+                      + f" {row['candidates']:5d} {row['ranked']:6d} {up_err:7.3f}", flush=True)
+    if not rows:
+        raise SystemExit("no object had enough visible pixels")
+    med = {s: statistics.median(r[s] for r in rows) for s in steps}
+    print(f"{'median of ' + str(len(rows)) + ' frames':44s} " + " ".join(f"{med[s]:8.2f}" for s in steps))
+    print(f"total per object: median {med['total_s']:.2f} s, max {max(r['total_s'] for r in rows):.2f} s "
+          f"(target <= {TARGET_S:.0f} s at m = {args.robot_grasps}, {args.hands} hands)")
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
