@@ -447,7 +447,7 @@ class Inference:
             "robot/widths": np.asarray(self.robot.widths, np.float64),
             "robot/quality": np.asarray(self.robot.quality, np.float64),
             "robot/scores": self.scores.astype(np.float32),
-            "robot/pair_scores": self.pair_scores.astype(np.float32).reshape(m, -1),
+            "robot/pair_scores": self.pair_scores.astype(np.float32).reshape(m, len(self.hands.vertices)),
             "robot/ranking": self.ranking.astype(np.int64),
             "hands/vertices": np.asarray(self.hands.vertices, np.float32),
             "hands/faces": self.hand_faces.astype(np.int64),
