@@ -8,9 +8,11 @@ Algorithm (:func:`synthesize_hand_grasps`; weights, thresholds and measurements 
    (:func:`cloud_sdf`: distance to the nearest cloud point, signed by a vote of the nearest
    points' normals, point-to-plane near the surface). Torch looks it up by trilinear
    interpolation (:func:`trilinear_torch`, equal to ``VoxelSDF.query``). With a human grasp
-   region, a second grid holds the unsigned distance to the region faces.
+   region, a second grid holds the unsigned distance to it: to the region faces of a render
+   mesh (``region_mask``), or to region points (``region_points``, :class:`PointRegionIndex`:
+   a robot that sees only a cloud has its region predictor's points, no mesh).
 2. **Initialisation** (seeded, batched): a surface point (on the region when the
-   human-preference prior is on), the palm facing it (``a_h = -n``), a stand-off along the
+   human-preference prior is on: a region face sample, or a region point), the palm facing it (``a_h = -n``), a stand-off along the
    normal, a roll about the normal (half of them with the fingers across the local principal
    axis of the surface, half uniform), and a grasp-type prototype pose (``GRASP_TYPES``).
 3. **Optimisation** (Adam, torch, the whole batch at once) over the finger joints (local
@@ -68,6 +70,7 @@ torch = require("torch", extra="train")
 # ---------------------------------------------------------------------------------------------
 CONTACT_DISTANCE_M = 0.005  # a hand vertex within this of the surface is "in contact"
 REGION_DISTANCE_M = 0.005  # a hand vertex within this of a region face "touches the region"
+REGION_TRANSFER_M = 0.005  # region_points_from_faces: a cloud point within this of a region face
 MAX_INSIDE_FRACTION = 0.05  # acceptance: at most this fraction of hand vertices inside
 MIN_FACING = 0.0  # acceptance: a_h . unit(nearest surface point - palm centre) at least this
 CAPSULE_SHRINK = 0.85  # hand_capsules: radius = this x the nearest skinned vertex (betas)
@@ -585,17 +588,81 @@ def cloud_sdf(points: np.ndarray, normals: np.ndarray, pitch: float | None = Non
     return VoxelSDF(grid=grid.astype(np.float32), origin=lo, pitch=float(pitch), surface=None)
 
 
-def region_distance_grid(
-    render_vertices: np.ndarray,
-    render_faces: np.ndarray,
-    region_mask: np.ndarray,
-    bounds: np.ndarray,
-    pitch: float,
-) -> tuple[VoxelSDF, SurfaceIndex]:
-    """Unsigned distance (metres) to the region faces on a grid over ``bounds`` (2, 3),
-    stored as a :class:`VoxelSDF` (all values >= 0), and the region's closest-point index."""
+class PointRegionIndex:
+    """The human grasp region given as points (e.g. the cloud points a region predictor put in
+    it), with the part of :class:`~cograsp.datagen.sdf.SurfaceIndex`'s interface the hand
+    synthesis uses (:meth:`distance`, :meth:`closest`), backed by a ``cKDTree``.
+
+    The region is modelled as the union of balls of ``radius`` about the points: the distance
+    of a query is ``max(0, |q - nearest point| - radius)``. A cloud of spacing ``s`` samples
+    the surface between its points, so the bare nearest-point distance over-reports contact
+    with the region by up to about ``s / 2`` (a vertex on the region surface midway between
+    points reads ``s / 2`` away; at 1024 points on a mug ``s`` is about 5 mm, as large as
+    REGION_DISTANCE_M). The default radius is half the median nearest-neighbour spacing of the
+    points (:func:`region_point_radius`), which brings the region surface to distance ~0 and
+    extends the region past its outermost points by the same half spacing; REGION_DISTANCE_M
+    is kept as it is.
+
+    points : (R, 3) float, metres, object frame; radius : metres (default: half the spacing)
+    """
+
+    def __init__(self, points: np.ndarray, radius: float | None = None) -> None:
+        self.points = np.asarray(points, np.float64).reshape(-1, 3)
+        if len(self.points) == 0:
+            raise MeshError("region points: need at least one point")
+        self.tree = cKDTree(self.points)
+        self.radius = region_point_radius(self.points, self.tree) if radius is None else float(radius)
+
+    def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Nearest region points (n, 3), distances (n,) as in :meth:`distance`, and unit
+        directions (n, 3) from the nearest region point to the query (zero where they meet):
+        ``SurfaceIndex.closest``'s shapes, with directions in place of face normals."""
+        points = np.asarray(points, np.float64).reshape(-1, 3)
+        d, near = self.tree.query(points)
+        offset = points - self.points[near]
+        unit = offset / np.maximum(d, 1e-12)[:, None]
+        return self.points[near], np.maximum(d - self.radius, 0.0), unit
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """Distances (n,) from points (n, 3) to the region, metres: ``max(0, d - radius)``
+        with ``d`` the distance to the nearest region point."""
+        d, _ = self.tree.query(np.asarray(points, np.float64).reshape(-1, 3))
+        return np.maximum(d - self.radius, 0.0)
+
+
+def point_region_distance_ref(
+    region_points: np.ndarray, radius: float, points: np.ndarray
+) -> np.ndarray:
+    """Slow reference of :meth:`PointRegionIndex.distance`: brute force over every pair."""
+    d = np.linalg.norm(
+        np.asarray(points, np.float64)[:, None] - np.asarray(region_points, np.float64)[None],
+        axis=2,
+    )
+    return np.maximum(d.min(axis=1) - radius, 0.0)
+
+
+def region_point_radius(points: np.ndarray, tree: cKDTree | None = None) -> float:
+    """Half the median nearest-neighbour spacing of region points (R, 3), metres (0 for a
+    single point): the radius :class:`PointRegionIndex` gives each point."""
+    if len(points) < 2:
+        return 0.0
+    return 0.5 * _cloud_spacing(points, tree if tree is not None else cKDTree(points))
+
+
+def mesh_region_index(
+    render_vertices: np.ndarray, render_faces: np.ndarray, region_mask: np.ndarray, pitch: float
+) -> SurfaceIndex:
+    """The closest-point index of the region faces (``region_mask`` (Fr,) bool over
+    ``render_faces``) of the render mesh."""
     faces = np.asarray(render_faces, np.int64)[np.asarray(region_mask, bool)]
-    index = SurfaceIndex.of(np.asarray(render_vertices, np.float64), faces, pitch)
+    return SurfaceIndex.of(np.asarray(render_vertices, np.float64), faces, pitch)
+
+
+def region_distance_grid(index, bounds: np.ndarray, pitch: float) -> VoxelSDF:
+    """Unsigned distance (metres) to the region on a grid over ``bounds`` (2, 3), stored as a
+    :class:`VoxelSDF` (all values >= 0). ``index``: anything with ``distance(points (n, 3))
+    -> (n,)``: the region faces' :class:`SurfaceIndex` (:func:`mesh_region_index`) or
+    region points' :class:`PointRegionIndex`."""
     lo, hi = bounds
     shape = tuple(int(s) for s in np.floor((hi - lo) / pitch) + 2)
     idx = np.indices(shape).reshape(3, -1).T
@@ -605,7 +672,33 @@ def region_distance_grid(
         origin=np.asarray(lo, np.float64),
         pitch=float(pitch),
         surface=None,
-    ), index
+    )
+
+
+def region_points_from_faces(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    region_mask: np.ndarray,
+    points: np.ndarray,
+    within_m: float = REGION_TRANSFER_M,
+) -> np.ndarray:
+    """(P,) bool: the cloud ``points`` (P, 3) whose nearest face of the mesh (vertices (V, 3),
+    faces (F, 3), same frame) is a region face (``region_mask`` (F,) bool) no farther than
+    ``within_m``: a face region carried over to a cloud (trimesh's exact closest points)."""
+    region_mask = np.asarray(region_mask, bool)
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    if not region_mask.any() or len(points) == 0:
+        return np.zeros(len(points), bool)
+    mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64),
+                           process=False)
+    # in chunks: trimesh caps the candidate faces of one query (thin objects hit it)
+    dist, tri = [], []
+    for i in range(0, len(points), 500):
+        _, d, t = trimesh.proximity.closest_point(mesh, points[i:i + 500])
+        dist.append(d)
+        tri.append(t)
+    dist, tri = np.concatenate(dist), np.concatenate(tri)
+    return region_mask[tri] & (dist <= within_m)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -991,7 +1084,7 @@ def measure_hands(
     sdf_values: np.ndarray,
     surface: _Surface,
     groups: np.ndarray,
-    region_index: SurfaceIndex | None,
+    region_index: SurfaceIndex | PointRegionIndex | None,
     max_inside: float = np.inf,
     palm_centres: np.ndarray | None = None,
     approach: np.ndarray | None = None,
@@ -1474,6 +1567,14 @@ def _optimise(
     }
 
 
+def _surface_normals(pts, sdf: VoxelSDF, points=None, normals=None) -> np.ndarray:
+    """(n, 3) outward unit normals at surface points pts (n, 3): the normal of the nearest
+    cloud point in cloud mode, else of the nearest volume face (``sdf.surface``)."""
+    if points is not None:
+        return normals[cKDTree(points).query(pts)[1]]
+    return sdf.surface.closest(pts)[2]
+
+
 def _seed_points(vertices, faces, region_mask, rng, count=4096):
     """Area-weighted surface samples (count, 3) with outward face normals, from the faces
     selected by ``region_mask`` (all when None)."""
@@ -1505,6 +1606,7 @@ def synthesize_hand_grasps(
     render_vertices: np.ndarray | None = None,
     render_faces: np.ndarray | None = None,
     region_mask: np.ndarray | None = None,
+    region_points: np.ndarray | None = None,
     prior: bool = True,
     points: np.ndarray | None = None,
     normals: np.ndarray | None = None,
@@ -1527,6 +1629,11 @@ def synthesize_hand_grasps(
     num : hands to deliver; rng : the only source of randomness
     render_vertices, render_faces : (Vr, 3), (Fr, 3)
         The render mesh that ``region_mask`` (Fr,) bool indexes (the human grasp region).
+    region_points : (R, 3) float, object frame, metres
+        The human grasp region as points instead of faces (e.g. the cloud points a region
+        predictor put in it; no mesh needed): distances to it by :class:`PointRegionIndex`
+        (balls of half the points' spacing), hands seeded on these points with the normal of
+        the nearest cloud point (cloud mode) or volume face. Exclusive with ``region_mask``.
     prior : the human-preference prior (hands on the region when there is one)
     points, normals : (P, 3) float
         Cloud mode: a surface cloud with outward unit normals (e.g. a completed cloud). The
@@ -1565,7 +1672,15 @@ def synthesize_hand_grasps(
         problems.append("give both volume_vertices and volume_faces, or neither")
     if not cloud and volume_vertices is None:
         problems.append("need a volume mesh or a cloud (points and normals)")
-    if region_mask is not None:
+    if region_mask is not None and region_points is not None:
+        problems.append("give region_mask (faces) or region_points, not both")
+    elif region_points is not None:
+        rp = np.asarray(region_points, np.float64)
+        if rp.ndim != 2 or rp.shape[1] != 3:
+            problems.append(f"region_points must be (R, 3), got {rp.shape}")
+        elif not np.all(np.isfinite(rp)):
+            problems.append("region_points are not finite")
+    elif region_mask is not None:
         if render_vertices is None or render_faces is None:
             problems.append("region_mask needs render_vertices and render_faces")
         elif len(region_mask) != len(render_faces):
@@ -1586,17 +1701,26 @@ def synthesize_hand_grasps(
         sdf = cloud_sdf(points, normals)
     else:
         sdf = VoxelSDF.from_mesh(volume_vertices, volume_faces)
-    has_region = region_mask is not None and bool(np.asarray(region_mask, bool).any())
-    region_grid = region_index = None
-    if has_region:
-        region_grid, region_index = region_distance_grid(
-            render_vertices, render_faces, region_mask, sdf.bounds, max(REGION_PITCH_M, sdf.pitch)
+    # the human grasp region: faces of the render mesh, or points; one index, one grid
+    region_index = None
+    if region_points is not None and len(region_points):
+        region_points = np.asarray(region_points, np.float64)
+        region_index = PointRegionIndex(region_points)
+    elif region_mask is not None and bool(np.asarray(region_mask, bool).any()):
+        region_index = mesh_region_index(
+            render_vertices, render_faces, region_mask, max(REGION_PITCH_M, sdf.pitch)
         )
+    has_region = region_index is not None
+    region_grid = None
+    if has_region:
+        region_grid = region_distance_grid(region_index, sdf.bounds, max(REGION_PITCH_M, sdf.pitch))
     stats["field_s"] = time.perf_counter() - t0
     use_region = bool(prior and has_region)
 
     # seeds: where hands start (the region with the prior on, else the whole surface)
-    if use_region:
+    if use_region and region_points is not None:
+        seeds = (region_points, _surface_normals(region_points, sdf, points, normals))
+    elif use_region:
         seeds = _seed_points(render_vertices, render_faces, region_mask, rng)
     elif cloud:
         seeds = (points, normals)
@@ -1747,6 +1871,9 @@ def synthesize_hand_grasps(
         "sdf_pitch_m": sdf.pitch,
         "hand_model": str("mano" if getattr(model, "is_official", False) else "cograsp_open_hand"),
     }
+    if region_points is not None:  # (only then: mesh-region results stay as they were)
+        params["region_points"] = int(len(region_points))
+        params["region_radius_m"] = float(getattr(region_index, "radius", 0.0))
     f32 = np.float32
     nv = model.n_vertices
     return HandGrasps(
