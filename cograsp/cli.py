@@ -348,6 +348,9 @@ def hand_grasps(
     region: Annotated[str | None, typer.Option(
         "--region", help="auto | annotated | predicted | none: the region hands are steered to (auto: the "
                          "object's annotation, else the predicted region of objects nobody annotated)")] = None,
+    source: Annotated[str | None, typer.Option(
+        "--source", help="mesh | complete: hands made on the repaired mesh, or on the completed cloud alone "
+                         "(the region then as cloud points)")] = None,
     mano_model: Annotated[Path | None, typer.Option(
         "--mano-model", help="your MANO_RIGHT.pkl (MANO licence, https://mano.is.tue.mpg.de); "
                              "default: $COGRASP_MANO_MODEL, else the open hand asset")] = None,
@@ -362,7 +365,8 @@ def hand_grasps(
         os.environ["COGRASP_MANO_MODEL"] = str(mano_model.resolve())
     if prior is not None and prior not in ("on", "off"):
         raise CograspError(f"--prior must be on or off, not {prior!r}")
-    explicit = {"hands": {"num": num, "prior": None if prior is None else prior == "on", "region": region}}
+    explicit = {"hands": {"num": num, "prior": None if prior is None else prior == "on", "region": region,
+                          "source": source}}
     _stage_command(["hand-grasps"], run, objects, preset, config, set_, force, executor, workers,
                    fail_fast, seed, explicit)
 

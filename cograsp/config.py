@@ -119,6 +119,9 @@ class HandsConfig:
     region: str = opt("auto", "region the hands are steered to: auto (the object's annotation where it has one, "
                               "nothing where it is annotated 'anywhere', else the predicted region), annotated, "
                               "predicted (region.h5, for every object) or none", choices=("auto", "annotated", "predicted", "none"))
+    source: str = opt("mesh", "what the hands are made on: the repaired mesh, or the completed cloud PC^c alone "
+                              "(perception-fed; the region as cloud points: region.h5's point_prob >= threshold, or "
+                              "the annotated faces carried to the cloud, an oracle)", choices=("mesh", "complete"))
     max_penetration_mm: float = opt(5.0, "acceptance: deepest hand vertex inside the object (mm)", low=0.0)
     max_object_in_hand_mm: float = opt(5.0, "acceptance: deepest object surface point inside the hand (mm); "
                                        "catches thin parts passing between hand vertices", low=0.0)

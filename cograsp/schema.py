@@ -11,9 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 SCHEMA_MAJOR = 1
-SCHEMA_MINOR = 3  # 1.1: hands.h5 object_in_hand_mm (two-way penetration); 1.2: region.h5;
+SCHEMA_MINOR = 4  # 1.1: hands.h5 object_in_hand_mm (two-way penetration); 1.2: region.h5;
 # 1.3: hands.h5 held (hold test); completion.h5 view, model, model_sha256, normals (completion
-# methods other than oracle)
+# methods other than oracle); 1.4: hands.h5 source, region_points, region_oracle (hands.source)
 SCHEMA = f"cograsp/{SCHEMA_MAJOR}.{SCHEMA_MINOR}"
 
 # Root attributes every file carries (DESIGN.md "Data").
@@ -209,6 +209,13 @@ HANDS = FileKind(
            "n_requested": "hands asked for", "n_accepted": "hands delivered",
            "region_source": "the region the hands were steered to: annotation | predicted | anywhere | "
                             "none (hands.region; since cograsp/1.2)",
+           "source": "what the hands were made on: mesh (the repaired volume) | complete (completion.h5's "
+                     "cloud alone; hands.source; since cograsp/1.4)",
+           "region_points": "cloud points in the region that steered the hands (source complete; 0 "
+                            "otherwise; since cograsp/1.4)",
+           "region_oracle": "the object's annotated region steered the hands (ground truth a deployed robot "
+                            "does not see; with source complete carried from its faces to the cloud points "
+                            "within 5 mm; since cograsp/1.4)",
            "outcome": "ok | shortfall", "message": "a sentence on the outcome"},
 )
 

@@ -107,26 +107,53 @@ def region_stage(ctx: UnitContext) -> Product:
     return Product(arrays, attrs, {"seconds": pred["seconds"]})
 
 
-def hands_region(rec: ObjectRecord, predicted: np.ndarray | None, choice: str):
-    """``(region_mask or None, source)``: the faces hands are steered to under ``choice``
-    (``hands.region``: auto, annotated, predicted or none) and where they came from
+def hands_region(rec: ObjectRecord, predicted: np.ndarray | None, choice: str, *,
+                 cloud: np.ndarray | None = None, predicted_points: np.ndarray | None = None):
+    """``(region or None, source)``: the region hands are steered to under ``choice``
+    (``hands.region``: auto, annotated, predicted or none) and where it came from
     ("annotation", "predicted", "anywhere" or "none").
 
     auto: the object's annotation (built-in parts or an authored region) where it has one;
     nothing for an object annotated "anywhere" (fruit, boxes); the predicted region for an
     object nobody annotated. predicted: the prediction for every object (what a deployed
     CoGrasp knows). An empty predicted region steers nothing.
+
+    The region is ``rec``'s faces, an (F,) bool mask, from ``predicted`` (F,) bool; or, given
+    ``cloud`` (P, 3) (``hands.source = "complete"``: hands made on the completed cloud, no
+    mesh), the (R, 3) cloud points in it: the predicted ones are ``predicted_points`` (P,)
+    bool (:func:`predicted_region_points`), the annotated ones the points on the annotated
+    faces (:func:`~cograsp.datagen.hand_grasps.region_points_from_faces`, within
+    REGION_TRANSFER_M): an oracle, as the annotation is on a mesh.
     """
     has_region = rec.region_source in ANNOTATED_SOURCES and rec.region_mask.any()
     if choice == "none":
         return None, "none"
     if choice == "annotated" or (choice == "auto" and (has_region or rec.region_source == "anywhere")):
-        if has_region:
+        if not has_region:
+            return None, "anywhere" if rec.region_source == "anywhere" else "none"
+        if cloud is None:
             return rec.region_mask, "annotation"
-        return None, "anywhere" if rec.region_source == "anywhere" else "none"
+        from cograsp.datagen.hand_grasps import region_points_from_faces
+
+        on = region_points_from_faces(rec.vertices, rec.faces, rec.region_mask, cloud)
+        return (cloud[on], "annotation") if on.any() else (None, "none")
+    if cloud is not None:
+        if predicted_points is not None and predicted_points.any():
+            return cloud[predicted_points], "predicted"
+        return None, "none"
     if predicted is not None and predicted.any():
         return predicted, "predicted"
     return None, "none"
+
+
+def predicted_region_points(point_prob: np.ndarray, threshold: float) -> np.ndarray:
+    """(P,) bool: the cloud points of region.h5 (``point_prob`` (P,) over completion.h5's
+    points) at or above ``threshold`` (region.h5's attribute); none when they are under
+    ``MIN_REGION_SHARE`` of the points (the rule the face mask applies to the area)."""
+    from cograsp.training.affordance import MIN_REGION_SHARE
+
+    mask = np.asarray(point_prob) >= float(threshold)
+    return mask if mask.mean() >= MIN_REGION_SHARE else np.zeros(len(mask), bool)
 
 
 def hand_model_id(model) -> str:
@@ -138,22 +165,34 @@ def hand_model_id(model) -> str:
     return f"open-hand:{sha256_file(model.source)[:12]}"
 
 
-def hand_grasps_for(rec: ObjectRecord, cfg, n: int, rng, *, region_mask, model):
+def hand_grasps_for(rec: ObjectRecord, cfg, n: int, rng, *, region_mask=None, model,
+                    region_points=None, points=None, normals=None):
     """``n`` hand grasps of object ``rec`` with the hand stage's settings (``cfg``: the
     ``hands`` config section), from ``rng``, steered to ``region_mask`` ((F,) bool over the
     render faces; None: anywhere). The hand stage and the blind selection/evaluation hands
-    all synthesise through here."""
+    all synthesise through here.
+
+    Cloud mode (what a robot sees): ``points``, ``normals`` (P, 3), e.g. completion.h5's, and
+    no mesh (the object's volume unused; acceptance against the cloud), steered to
+    ``region_points`` ((R, 3), e.g. :func:`hands_region` with ``cloud``) instead of faces."""
     from cograsp.datagen.hand_grasps import synthesize_hand_grasps
 
+    cloud = points is not None
+    mesh_region = {} if region_points is not None else {
+        "render_vertices": rec.vertices, "render_faces": rec.faces, "region_mask": region_mask}
     return synthesize_hand_grasps(
-        model, rec.volume_vertices, rec.volume_faces, n, rng,
-        render_vertices=rec.vertices, render_faces=rec.faces, region_mask=region_mask, prior=cfg.prior,
-        max_penetration_mm=cfg.max_penetration_mm,
+        model, None if cloud else rec.volume_vertices, None if cloud else rec.volume_faces, n, rng,
+        **mesh_region, region_points=region_points, points=points, normals=normals,
+        prior=cfg.prior, max_penetration_mm=cfg.max_penetration_mm,
         max_object_in_hand_mm=cfg.max_object_in_hand_mm, min_contacts=cfg.min_contacts,
         betas_scale=cfg.betas_scale, steps=cfg.steps, batch=cfg.batch, rounds=cfg.rounds)
 
 
 def hands_stage(ctx: UnitContext) -> Product:
+    """Hand grasps of one object (``hands.h5``) from its repaired mesh (``hands.source =
+    "mesh"``), or from its completed cloud alone (``"complete"``, completion.h5), steered to
+    the region ``hands.region`` picks (:func:`hands_region`: faces on the mesh, cloud points
+    on the cloud). The hold test is a physics check against the true object either way."""
     import numpy as np
 
     from cograsp.datagen.hand_grasps import hand_point_ids
@@ -162,9 +201,20 @@ def hands_stage(ctx: UnitContext) -> Product:
     rec = ObjectRecord.from_arrays(*ctx.read("object"))
     cfg = ctx.cfg.hands
     model = HandModel.default()
-    predicted, _ = ctx.read("region")
-    region, region_source = hands_region(rec, predicted["predicted"].astype(bool), cfg.region)
-    hands = hand_grasps_for(rec, cfg, cfg.num, ctx.rng(), region_mask=region, model=model)
+    predicted, predicted_attrs = ctx.read("region")
+    cloud = {}
+    if cfg.source == "complete":
+        completion, _ = ctx.read("completion")
+        cloud = {"points": completion["points"].astype(np.float64),
+                 "normals": completion["normals"].astype(np.float64)}
+        region, region_source = hands_region(
+            rec, None, cfg.region, cloud=cloud["points"],
+            predicted_points=predicted_region_points(predicted["point_prob"], predicted_attrs["threshold"]))
+        steer = {"region_points": region}
+    else:
+        region, region_source = hands_region(rec, predicted["predicted"].astype(bool), cfg.region)
+        steer = {"region_mask": region}
+    hands = hand_grasps_for(rec, cfg, cfg.num, ctx.rng(), model=model, **steer, **cloud)
     if region is not None and not hands.region_used:  # hands.prior off: no region steered them
         region_source = "none"
     arrays = {
@@ -178,8 +228,11 @@ def hands_stage(ctx: UnitContext) -> Product:
         "region_vertices": hands.region_vertices, "energy": hands.energy,
     }
     arrays = {k: (v.astype(np.float32) if v.dtype.kind == "f" else v) for k, v in arrays.items()}
+    n_region_points = len(region) if cfg.source == "complete" and region_source != "none" else 0
     attrs = {"hand_model": hand_model_id(model), "prior": bool(hands.prior),
              "region_used": bool(hands.region_used), "region_source": region_source,
+             "source": cfg.source, "region_points": int(n_region_points),
+             "region_oracle": region_source == "annotation",
              "n_requested": int(hands.n_requested),
              "n_accepted": int(hands.n_accepted), "outcome": hands.outcome,
              "message": hands.message, "params": json.dumps(hands.params, default=float)}
@@ -194,6 +247,11 @@ def hands_stage(ctx: UnitContext) -> Product:
             attrs["message"] = (f"{hands.message}; {n} of {hold_attrs['n_tested']} passed the hold "
                                 "test (hands.keep_held: only those kept)")
     return Product(arrays, attrs, stats)
+
+
+def hands_reads(cfg) -> tuple[str, ...]:
+    """File kinds the hand stage reads: completion.h5 too when it works on the cloud."""
+    return ("object", "region", "completion") if cfg.hands.source == "complete" else ("object", "region")
 
 
 # the hands.h5 datasets with one row per hand (filtered together by hands.keep_held)
@@ -231,5 +289,5 @@ register(Stage(name="human-region", kind="region", sections=("region",), reads=(
                compute="cograsp.datagen.grasps:region_stage", fingerprint="cograsp.datagen.grasps:region_fingerprint",
                help="predicted human grasp region: where a person would hold the object (no annotation used)"))
 register(Stage(name="hand-grasps", kind="hands", sections=("hands",), reads=("object", "region"),
-               compute="cograsp.datagen.grasps:hands_stage",
+               compute="cograsp.datagen.grasps:hands_stage", reads_for="cograsp.datagen.grasps:hands_reads",
                help="human (MANO-format) hand grasps, steered to the human grasp region (hands.region)"))

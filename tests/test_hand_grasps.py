@@ -4,6 +4,8 @@ the region submesh, never the voxel SDF)."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -560,3 +562,140 @@ def test_hand_shapes_vary_and_not_at_scale_zero(runs, model, builtin_records):
                betas_scale=0.0)
     assert mean.n_accepted >= 1 and not mean.betas.any()
     assert np.ptp(_hand_lengths(model, mean.betas)) == 0.0
+
+
+# --- the region as points (cloud mode: what a robot that sees only a cloud has) -------------
+def test_point_region_index_equals_brute_force():
+    from cograsp.datagen.hand_grasps import PointRegionIndex, point_region_distance_ref
+
+    rng = np.random.default_rng(5)
+    region = rng.uniform(-0.05, 0.05, size=(300, 3))
+    query = rng.uniform(-0.08, 0.08, size=(2000, 3))
+    index = PointRegionIndex(region)
+    d = np.linalg.norm(region[:, None] - region[None], axis=2)
+    np.fill_diagonal(d, np.inf)
+    assert index.radius == pytest.approx(0.5 * np.median(d.min(axis=1)))  # half the spacing
+    for radius in (index.radius, 0.0):
+        got = PointRegionIndex(region, radius).distance(query)
+        np.testing.assert_allclose(got, point_region_distance_ref(region, radius, query), atol=1e-12)
+    near, dist, _ = index.closest(query)
+    np.testing.assert_allclose(dist, index.distance(query))
+    # the nearest region point is the one the distance is measured to (0 inside its ball)
+    np.testing.assert_allclose(
+        np.maximum(np.linalg.norm(near - query, axis=1) - index.radius, 0.0), dist, atol=1e-12
+    )
+    assert np.all(dist >= 0) and np.any(dist == 0)
+
+
+def test_region_points_and_region_mask_are_exclusive(model, builtin_records):
+    rec = builtin_records["builtin/mug-0"]
+    with pytest.raises(ConfigError, match="region_mask .* or region_points, not both"):
+        synthesize_hand_grasps(
+            model, rec.volume_vertices, rec.volume_faces, 2, np.random.default_rng(0),
+            render_vertices=rec.vertices, render_faces=rec.faces, region_mask=rec.region_mask,
+            region_points=rec.vertices[:10],
+        )
+    with pytest.raises(ConfigError, match=r"region_points must be \(R, 3\)"):
+        synthesize_hand_grasps(
+            model, rec.volume_vertices, rec.volume_faces, 2, np.random.default_rng(0),
+            region_points=np.zeros((4, 2)),
+        )
+
+
+@pytest.fixture(scope="module")
+def mug_cloud(builtin_records):
+    """builtin/mug-0 as a cloud of 2048 surface points with normals, and the cloud points on
+    its annotated region (the handle: 3 % of the surface) by nearest face."""
+    from cograsp.datagen.hand_grasps import region_points_from_faces
+
+    rec = builtin_records["builtin/mug-0"]
+    pts, fid = trimesh.sample.sample_surface_even(rec.volume, 2048, seed=4)
+    on = region_points_from_faces(rec.vertices, rec.faces, rec.region_mask, pts)
+    return rec, pts, rec.volume.face_normals[fid], on
+
+
+def test_region_points_steer_cloud_hands_onto_the_region(model, mug_cloud):
+    """Cloud mode, no mesh: hands steered to the region points touch the region (exact share
+    of their contact vertices on the annotated faces, region_contact_share) far more than
+    hands with the prior off. Measured (seed 2, 6 hands, 60 steps): 0.15 vs 0.08 or less."""
+    rec, pts, nrm, on = mug_cloud
+    assert 40 <= on.sum() <= 120  # the handle's share of an even cloud
+
+    def cloud_hands(**kw):
+        return synthesize_hand_grasps(
+            model, None, None, 6, np.random.default_rng(2), points=pts, normals=nrm,
+            region_points=pts[on], steps=60, batch=32, rounds=2, **kw,
+        )
+
+    on_hands, off_hands = cloud_hands(), cloud_hands(prior=False)
+    assert on_hands.region_used and not off_hands.region_used
+    assert on_hands.params["region_points"] == on.sum() and on_hands.params["source"] == "cloud"
+    assert on_hands.n_accepted >= 4 and off_hands.n_accepted >= 4
+    share_on = region_contact_share(rec.vertices, rec.faces, rec.region_mask, on_hands.vertices)
+    share_off = region_contact_share(rec.vertices, rec.faces, rec.region_mask, off_hands.vertices)
+    assert share_on >= 0.10 and share_on >= share_off + 0.05, (share_on, share_off)
+    # the synthesiser's own count: hand vertices near the region points
+    assert on_hands.region_vertices.mean() > off_hands.region_vertices.mean()
+
+
+def test_hands_region_on_a_cloud(builtin_records, mug_cloud):
+    """hands.source = complete: the region comes as cloud points; the annotation (an oracle)
+    is carried from its faces to the cloud points within 5 mm of them; the prediction is
+    region.h5's points at or above its threshold."""
+    from cograsp.datagen.grasps import hands_region, predicted_region_points
+
+    rec, pts, _, on = mug_cloud
+    region, source = hands_region(rec, None, "auto", cloud=pts)
+    assert source == "annotation" and np.array_equal(region, pts[on])
+    # every transferred point lies within 5 mm of an annotated face, and most such points are on
+    sub = trimesh.Trimesh(rec.vertices, rec.faces[rec.region_mask], process=False)
+    _, dist, _ = trimesh.proximity.closest_point(sub, region)
+    assert dist.max() <= 0.005
+    _, dist_all, _ = trimesh.proximity.closest_point(sub, pts)
+    assert on.sum() >= 0.8 * (dist_all <= 0.002).sum()
+    prob = np.linspace(0.0, 1.0, len(pts))
+    picked = predicted_region_points(prob, 0.9)
+    region, source = hands_region(rec, None, "predicted", cloud=pts, predicted_points=picked)
+    assert source == "predicted" and np.array_equal(region, pts[prob >= 0.9])
+    # under MIN_REGION_SHARE of the points: no region, as for faces
+    assert not predicted_region_points(prob, 0.995).any()
+    assert hands_region(rec, None, "predicted", cloud=pts, predicted_points=picked & False) == (
+        None, "none")
+    box = builtin_records["builtin/box-0"]  # annotated "anywhere"
+    assert hands_region(box, None, "auto", cloud=pts) == (None, "anywhere")
+
+
+def test_hand_stage_on_the_completed_cloud(tmp_path):
+    """hands.source = complete: the hand stage reads completion.h5 (its inputs in the
+    manifest), makes the hands on that cloud alone, steered to region.h5's predicted points,
+    and says so in hands.h5 (source, region_points, region_oracle); the file validates."""
+    from cograsp.run import RunFolder
+    from cograsp.stages import STAGES, load_stages, run_stages
+    from cograsp.store import read_file, validate_file
+
+    load_stages()
+    cfg = build_config(preset="tiny", sets=[
+        "hands.source=complete", "hands.region=predicted", "complete.n_points=2048",
+        "hands.num=2", "hands.steps=40", "hands.batch=16", "hands.rounds=2"])
+    assert "completion" in STAGES["hand-grasps"].reads_of(cfg)
+    assert "completion" not in STAGES["hand-grasps"].reads_of(build_config(preset="tiny"))
+    oid = "builtin/mug-0"
+    run = RunFolder(tmp_path / "run")
+    summaries = run_stages(run, ["hand-grasps"], [oid], cfg, executor="serial")
+    assert all(not s.failed for s in summaries), [s.failed for s in summaries]
+    run = RunFolder(run.root)
+    path = run.path(oid, "hands")
+    arrays, attrs = read_file(path, "hands")
+    assert validate_file(path) == []
+    assert attrs["source"] == "complete" and json.loads(attrs["params"])["source"] == "cloud"
+    assert run.rel_path(oid, "completion") in run.files[run.rel_path(oid, "hands")].inputs
+    region, region_attrs = read_file(run.path(oid, "region"), "region")
+    cloud, _ = read_file(run.path(oid, "completion"), "completion")
+    assert region["point_prob"].shape == (len(cloud["points"]),)
+    n_pred = int((region["point_prob"] >= region_attrs["threshold"]).sum())
+    if attrs["region_source"] == "predicted":
+        assert attrs["region_points"] == n_pred > 0 and attrs["region_used"]
+    else:
+        assert attrs["region_source"] == "none" and attrs["region_points"] == 0
+    assert not attrs["region_oracle"]
+    assert len(arrays["vertices"]) == attrs["n_accepted"] >= 1
