@@ -611,7 +611,9 @@ class PointRegionIndex:
         if len(self.points) == 0:
             raise MeshError("region points: need at least one point")
         self.tree = cKDTree(self.points)
-        self.radius = region_point_radius(self.points, self.tree) if radius is None else float(radius)
+        self.radius = (
+            region_point_radius(self.points, self.tree) if radius is None else float(radius)
+        )
 
     def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Nearest region points (n, 3), distances (n,) as in :meth:`distance`, and unit
@@ -689,12 +691,13 @@ def region_points_from_faces(
     points = np.asarray(points, np.float64).reshape(-1, 3)
     if not region_mask.any() or len(points) == 0:
         return np.zeros(len(points), bool)
-    mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64),
-                           process=False)
+    mesh = trimesh.Trimesh(
+        np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=False
+    )
     # in chunks: trimesh caps the candidate faces of one query (thin objects hit it)
     dist, tri = [], []
     for i in range(0, len(points), 500):
-        _, d, t = trimesh.proximity.closest_point(mesh, points[i:i + 500])
+        _, d, t = trimesh.proximity.closest_point(mesh, points[i : i + 500])
         dist.append(d)
         tri.append(t)
     dist, tri = np.concatenate(dist), np.concatenate(tri)

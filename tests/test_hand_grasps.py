@@ -4,6 +4,7 @@ the region submesh, never the voxel SDF)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -617,7 +618,7 @@ def mug_cloud(builtin_records):
 def test_region_points_steer_cloud_hands_onto_the_region(model, mug_cloud):
     """Cloud mode, no mesh: hands steered to the region points touch the region (exact share
     of their contact vertices on the annotated faces, region_contact_share) far more than
-    hands with the prior off. Measured (seed 2, 6 hands, 60 steps): 0.15 vs 0.08 or less."""
+    hands with the prior off. Measured (seed 2, 6 hands, 60 steps): 0.17 vs 0.03."""
     rec, pts, nrm, on = mug_cloud
     assert 40 <= on.sum() <= 120  # the handle's share of an even cloud
 
@@ -663,6 +664,10 @@ def test_hands_region_on_a_cloud(builtin_records, mug_cloud):
         None, "none")
     box = builtin_records["builtin/box-0"]  # annotated "anywhere"
     assert hands_region(box, None, "auto", cloud=pts) == (None, "anywhere")
+    # auto on an object nobody annotated: the predicted points
+    unannotated = dataclasses.replace(rec, region_source="none")
+    region, source = hands_region(unannotated, None, "auto", cloud=pts, predicted_points=picked)
+    assert source == "predicted" and len(region) == picked.sum()
 
 
 def test_hand_stage_on_the_completed_cloud(tmp_path):
