@@ -24,6 +24,16 @@ Algorithm (:func:`sample_robot_grasps`, details and defaults in ``docs/gripper.m
    (the gripper's fixed pool) must be at least ``table_clearance_m`` above the table (world
    ``z = 0``, object in its resting pose) and at least ``collision_margin_m`` outside the
    object (voxel SDF). Links whose bounding sphere is clear of the object are skipped.
+   With ``obstacles`` (other objects' observed points, clutter), every checked gripper point
+   must also be at least ``obstacle_margin_m`` from every obstacle point (KD-tree).
+
+**Collision target.** With a mesh (``volume_vertices``/``volume_faces``) the SDF is the repaired
+volume's (``collision = "mesh"``). Without one (cloud-only mode, what a robot with a depth camera
+has) it is estimated from the cloud with outward normals (:func:`cloud_sdf`, ``collision =
+"cloud"``), the epsilon torques are about the cloud centroid and scaled by the largest distance
+of a cloud point from it. Such a field is only as good as the normals: PCA normals oriented
+away from the centroid flip in concave parts and there the cloud SDF reads inside-out
+(``docs/gripper.md``).
 5. **Diversity.** Survivors are kept in sampling order unless a kept grasp is closer than
    ``dedup_translation_m`` *and* ``dedup_rotation_rad`` (a half-turn about ``a`` is the same
    parallel-jaw grasp), until ``num`` are kept or the budget is spent.
@@ -63,6 +73,10 @@ DEFAULT_DEDUP_TRANSLATION_M = 0.005  # kept grasps differ by >= 5 mm in T ...
 DEFAULT_DEDUP_ROTATION_RAD = math.radians(10.0)  # ... or by >= 10 deg in R
 DEFAULT_TABLE_CLEARANCE_M = 0.002  # every gripper point >= 2 mm above the table top
 DEFAULT_COLLISION_MARGIN_M = 0.001  # every gripper point >= 1 mm outside the object
+# Obstacle points are samples of a surface, not the surface: between two neighbouring points
+# of a 2-3 mm-spaced camera cloud a gripper point can lie ~1.5 mm from the surface yet farther
+# from both points, so the margin to obstacle points is wider than to the object's field.
+DEFAULT_OBSTACLE_MARGIN_M = 0.005  # every gripper point >= 5 mm from every obstacle point
 DEFAULT_WIDTH_MARGIN_M = 0.01  # opening = width + 10 mm (5 mm free on each side)
 # Pairs narrower than this are rims, seams or scan noise rather than the object's body (the
 # 2-3 mm lid seam of 002_master_chef_can would otherwise be "graspable"), and below ~2.5 SDF
@@ -101,6 +115,7 @@ class RobotGrasps:
     quality : (m,) float64         robot-only ranking score (= epsilon)
     gripper_id : str               GripperDescription.id
     source : "mesh" | "cloud"      where the contacts came from
+                                   (params["collision"]: what the collision check was against)
     n_candidates : int             candidate poses built
     n_checked : int                candidates that reached the full collision check
     outcome : "ok" | "shortfall" | "no_grasp_fits"
@@ -163,8 +178,8 @@ class RobotGrasps:
 # Sampler
 # ---------------------------------------------------------------------------------------------
 def sample_robot_grasps(
-    volume_vertices: np.ndarray,
-    volume_faces: np.ndarray,
+    volume_vertices: np.ndarray | None,
+    volume_faces: np.ndarray | None,
     world_from_object: np.ndarray,
     gripper: Gripper,
     num: int,
@@ -188,13 +203,19 @@ def sample_robot_grasps(
     cone_edges: int = DEFAULT_CONE_EDGES,
     batch: int = DEFAULT_BATCH,
     sdf: VoxelSDF | None = None,
+    obstacles: np.ndarray | None = None,
+    obstacle_margin_m: float = DEFAULT_OBSTACLE_MARGIN_M,
 ) -> RobotGrasps:
     """Sample ``num`` diverse, antipodal, collision-free grasps of one object.
 
     Parameters
     ----------
-    volume_vertices : (V, 3) float; volume_faces : (F, 3) int
-        The repaired watertight volume, object frame, metres (collision checks always use it).
+    volume_vertices : (V, 3) float or None; volume_faces : (F, 3) int or None
+        The repaired watertight volume, object frame, metres: the collision check, the centre
+        of mass and the torque length use it (``params["collision"] = "mesh"``). Both None
+        (cloud-only mode, needs ``points``/``normals``): the collision field is
+        :func:`cloud_sdf` of the cloud, the centre its centroid, the torque length the largest
+        distance of a cloud point from it (``params["collision"] = "cloud"``).
     world_from_object : (4, 4) float
         Resting pose on the table whose top is world ``z = 0``.
     gripper : Gripper
@@ -236,7 +257,15 @@ def sample_robot_grasps(
     batch : int
         First contacts drawn per round.
     sdf : VoxelSDF, optional
-        A prebuilt field of the same volume (built here when omitted).
+        A prebuilt field of the same volume (mesh mode) or cloud (cloud-only mode), built
+        here when omitted.
+    obstacles : (K, 3) float, optional
+        Points of other objects seen around this one (clutter), object frame, metres; not the
+        object's own points and not the table (``table_clearance_m`` handles it). A candidate
+        with a checked gripper point closer than ``obstacle_margin_m`` to one collides.
+    obstacle_margin_m : float
+        Smallest allowed distance of a gripper point to an obstacle point, metres (see
+        :data:`DEFAULT_OBSTACLE_MARGIN_M`).
 
     Returns
     -------
@@ -248,23 +277,39 @@ def sample_robot_grasps(
     Raises
     ------
     ConfigError
-        Invalid parameters (reported together).
+        Invalid parameters, a missing volume without a cloud, or obstacles that are not
+        finite (K, 3) points (reported together).
     MeshError
         An empty or non-watertight volume (from the SDF build).
     """
-    vertices = np.asarray(volume_vertices, np.float64)
-    faces = np.asarray(volume_faces, np.int64)
+    has_volume = volume_vertices is not None or volume_faces is not None
+    vertices = np.asarray(volume_vertices if has_volume else np.zeros((0, 3)), np.float64)
+    faces = np.asarray(volume_faces if has_volume else np.zeros((0, 3)), np.int64)
     world_from_object = np.asarray(world_from_object, np.float64)
     _validate(locals())
-    if len(faces) == 0:
+    if has_volume and len(faces) == 0:
         raise MeshError("sample_robot_grasps: the volume has no faces")
     source = "mesh" if points is None else "cloud"
+    if source == "cloud":
+        cloud_points, cloud_normals = _check_cloud(points, normals)
+    obstacle_points = _check_obstacles(obstacles)
     start_time = time.perf_counter()
-    sdf = VoxelSDF.from_mesh(vertices, faces) if sdf is None else sdf
-    sdf_build_s = time.perf_counter() - start_time
-    volume = trimesh.Trimesh(vertices, faces, process=False)
-    center = np.asarray(volume.center_mass, np.float64)
-    length = float(np.linalg.norm(vertices - center, axis=1).max())
+    if has_volume:
+        sdf = VoxelSDF.from_mesh(vertices, faces) if sdf is None else sdf
+        sdf_build_s = time.perf_counter() - start_time
+        volume = trimesh.Trimesh(vertices, faces, process=False)
+        center = np.asarray(volume.center_mass, np.float64)
+        length = float(np.linalg.norm(vertices - center, axis=1).max())
+    else:
+        if sdf is None:
+            # lazy: the cloud field lives beside the hand sampler, which imports torch
+            from cograsp.datagen.hand_grasps import cloud_sdf
+
+            sdf = cloud_sdf(cloud_points, cloud_normals)
+        sdf_build_s = time.perf_counter() - start_time
+        # No mesh: the centroid of the (evenly sampled) cloud stands in for the centre of mass.
+        center = cloud_points.mean(axis=0)
+        length = float(np.linalg.norm(cloud_points - center, axis=1).max())
     torsion = 2.0 / 3.0 * friction * patch_radius_m
     cos_cone = math.cos(math.atan(friction))
     max_width = gripper.stroke_m - width_margin_m
@@ -288,12 +333,22 @@ def sample_robot_grasps(
         "max_contact_offset_m": max_contact_offset_m,
         "torque_length_m": length,
         "sdf_pitch_m": sdf.pitch,
+        "collision": "mesh" if has_volume else "cloud",
     }
+    if obstacle_points is not None:
+        params["obstacle_margin_m"] = obstacle_margin_m
+        params["n_obstacle_points"] = len(obstacle_points)
     if source == "cloud":
-        cloud_points, cloud_normals = _check_cloud(points, normals)
         cloud = _Cloud.of(cloud_points, cloud_normals)
     checker = CollisionChecker(
-        gripper, sdf, world_from_object, table_clearance_m, collision_margin_m, collision_points
+        gripper,
+        sdf,
+        world_from_object,
+        table_clearance_m,
+        collision_margin_m,
+        collision_points,
+        obstacles=obstacle_points,
+        obstacle_margin=obstacle_margin_m,
     )
 
     kept: dict[str, list[np.ndarray]] = {
@@ -425,6 +480,7 @@ def sample_robot_grasps(
             "sdf_query_s": checker.sdf_seconds,
             "sdf_points": float(checker.n_sdf_points),
             "epsilon_s": epsilon_s,
+            "obstacle_s": checker.obstacle_seconds,
         },
     )
 
@@ -433,6 +489,12 @@ def _validate(args: dict[str, Any]) -> None:
     problems = []
     if args["world_from_object"].shape != (4, 4):
         problems.append(f"world_from_object must be (4, 4), got {args['world_from_object'].shape}")
+    if (args["volume_vertices"] is None) != (args["volume_faces"] is None):
+        problems.append("give both volume_vertices and volume_faces, or neither")
+    elif args["volume_vertices"] is None and args["points"] is None:
+        problems.append(
+            "without a volume (volume_vertices=None) give the cloud: points and normals"
+        )
     if args["vertices"].ndim != 2 or args["vertices"].shape[-1] != 3:
         problems.append(f"volume_vertices must be (V, 3), got {args['vertices'].shape}")
     if int(args["num"]) != args["num"] or args["num"] < 0:
@@ -460,6 +522,7 @@ def _validate(args: dict[str, Any]) -> None:
         "min_width_m",
         "collision_margin_m",
         "patch_radius_m",
+        "obstacle_margin_m",
     ):
         if not args[name] >= 0:
             problems.append(f"{name} must be >= 0, got {args[name]}")
@@ -529,6 +592,22 @@ def _check_cloud(points, normals) -> tuple[np.ndarray, np.ndarray]:
     if not np.all(np.isfinite(p)) or not np.all(norm > 0):
         raise ConfigError("points must be finite and normals non-zero")
     return p, n / norm[:, None]
+
+
+def _check_obstacles(obstacles) -> np.ndarray | None:
+    """Obstacle points as (K, 3) float64 (None when none are given)."""
+    if obstacles is None:
+        return None
+    p = np.asarray(obstacles, np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ConfigError(f"sample_robot_grasps: obstacles must be (K, 3) points, got {p.shape}")
+    bad = ~np.isfinite(p).all(axis=1)
+    if bad.any():
+        raise ConfigError(
+            f"sample_robot_grasps: {int(bad.sum())} of {len(p)} obstacle points are not finite "
+            f"(first: row {int(np.flatnonzero(bad)[0])})"
+        )
+    return p
 
 
 # ---------------------------------------------------------------------------------------------
@@ -716,12 +795,15 @@ def _is_duplicate(pose: np.ndarray, kept: list[np.ndarray], dt: float, dr: float
 # Collision check
 # ---------------------------------------------------------------------------------------------
 class CollisionChecker:
-    """Gripper-vs-object (voxel SDF) and gripper-vs-table checks, vectorised over candidates.
+    """Gripper-vs-object (voxel SDF), gripper-vs-table and, optionally, gripper-vs-obstacle
+    points checks, vectorised over candidates.
 
     A candidate is free when every one of the gripper's first ``n_points`` pool samples is at
-    world ``z >= clearance`` (object in ``world_from_object``) and has SDF ``>= margin``. A
+    world ``z >= clearance`` (object in ``world_from_object``), has SDF ``>= margin`` and lies
+    at least ``obstacle_margin`` from every point of ``obstacles`` ((K, 3), object frame). A
     link whose bounding sphere's centre has SDF above ``radius + margin + 2 pitch`` is clear
-    of the object without testing its points.
+    of the object without testing its points; one whose sphere is farther than
+    ``obstacle_margin`` from every obstacle point is clear of the obstacles.
     """
 
     def __init__(
@@ -732,8 +814,14 @@ class CollisionChecker:
         clearance: float,
         margin: float,
         n_points: int,
+        *,
+        obstacles: np.ndarray | None = None,
+        obstacle_margin: float = DEFAULT_OBSTACLE_MARGIN_M,
     ):
         self.gripper, self.sdf = gripper, sdf
+        self.obstacle_margin = float(obstacle_margin)
+        has_obstacles = obstacles is not None and len(obstacles) > 0
+        self.obstacle_tree = cKDTree(np.asarray(obstacles, np.float64)) if has_obstacles else None
         self.world_from_object = np.asarray(world_from_object, np.float64)
         self.clearance, self.margin = float(clearance), float(margin)
         self.groups = gripper._groups(int(n_points))
@@ -752,6 +840,7 @@ class CollisionChecker:
         self.n_sdf_points = 0  # statistics for benchmarks: points tested against the SDF,
         self.seconds = 0.0  # time in free() (table + object checks),
         self.sdf_seconds = 0.0  # time in SDF queries alone
+        self.obstacle_seconds = 0.0  # time in obstacle KD-tree queries
 
     def lowest_z(self, object_from_gripper: np.ndarray, openings: np.ndarray) -> np.ndarray:
         """(m,) lowest world z of the gripper's points for poses (m, 4, 4) at openings (m,)."""
@@ -829,6 +918,37 @@ class CollisionChecker:
             hit = self.sdf.any_below_xyz(posed[:, 0], posed[:, 1], posed[:, 2], self.margin)
             self.sdf_seconds += time.perf_counter() - tic
             ok[rows[hit]] = False
+        if self.obstacle_tree is not None:
+            tic = time.perf_counter()
+            ok &= self._obstacle_free(object_from_link, ok)
+            self.obstacle_seconds += time.perf_counter() - tic
+        return ok
+
+    def _obstacle_free(self, object_from_link: np.ndarray, todo: np.ndarray) -> np.ndarray:
+        """(m,) bool: no checked gripper point of the candidates ``todo`` (m,) bool within
+        ``obstacle_margin`` of an obstacle point (True where not tested)."""
+        tree, margin = self.obstacle_tree, self.obstacle_margin
+        ok = np.ones(len(object_from_link), bool)
+        for (link, _), pts in zip(self.groups, self.points_t, strict=True):
+            rows = np.flatnonzero(todo & ok)
+            if len(rows) == 0:
+                break
+            t = object_from_link[rows, link]
+            # Cull: a link whose bounding sphere is farther than the margin from every obstacle
+            # point cannot come within it (1 um slack for the float32 posing below).
+            center = np.einsum("mij,j->mi", t[:, :3, :3], self.centers[link]) + t[:, :3, 3]
+            reach = self.radii[link] + margin + 1e-6
+            d, _ = tree.query(center, distance_upper_bound=reach)
+            near = d < reach
+            rows, t = rows[near], t[near]
+            if len(rows) == 0:
+                continue
+            rot = np.ascontiguousarray(t[:, :3, :3], dtype=np.float32)
+            posed = rot @ pts + t[:, :3, 3, None].astype(np.float32)  # (r, 3, k)
+            flat = posed.transpose(0, 2, 1).reshape(-1, 3).astype(np.float64)
+            d, _ = tree.query(flat, distance_upper_bound=margin)  # inf beyond the margin
+            hit = (d < margin).reshape(len(rows), -1).any(axis=1)
+            ok[rows[hit]] = False
         return ok
 
 
@@ -841,14 +961,42 @@ def collision_free_ref(
     clearance: float,
     margin: float,
     n_points: int,
+    *,
+    obstacles: np.ndarray | None = None,
+    obstacle_margin: float = DEFAULT_OBSTACLE_MARGIN_M,
 ) -> np.ndarray:
     """Slow reference for :meth:`CollisionChecker.free`: one candidate at a time, every point
-    posed by :meth:`Gripper.posed_points` and interpolated (no culling)."""
+    posed by :meth:`Gripper.posed_points` and interpolated (no culling); obstacles by
+    :func:`obstacle_free_ref`."""
     out = np.zeros(len(object_from_gripper), bool)
     for i in range(len(out)):
         pts = gripper.posed_points(object_from_gripper[i : i + 1], openings[i : i + 1], n_points)[0]
         z = pts @ world_from_object[2, :3] + world_from_object[2, 3]
         out[i] = bool(z.min() >= clearance and sdf.query(pts).min() >= margin)
+    if obstacles is not None and len(obstacles):
+        out &= obstacle_free_ref(
+            gripper, obstacles, object_from_gripper, openings, obstacle_margin, n_points
+        )
+    return out
+
+
+def obstacle_free_ref(
+    gripper: Gripper,
+    obstacles: np.ndarray,
+    object_from_gripper: np.ndarray,
+    openings: np.ndarray,
+    margin: float,
+    n_points: int,
+) -> np.ndarray:
+    """Slow reference for the obstacle part of :meth:`CollisionChecker.free`: (m,) bool, True
+    where every one of the gripper's first ``n_points`` points lies at least ``margin`` from
+    every obstacle point (K, 3), by brute-force distances, one candidate at a time."""
+    obstacles = np.asarray(obstacles, np.float64)
+    out = np.ones(len(object_from_gripper), bool)
+    for i in range(len(out)):
+        pts = gripper.posed_points(object_from_gripper[i : i + 1], openings[i : i + 1], n_points)[0]
+        d = np.linalg.norm(pts[:, None, :] - obstacles[None, :, :], axis=2)  # (n_points, K)
+        out[i] = bool(d.min() >= margin)
     return out
 
 
