@@ -324,7 +324,7 @@ def robot_grasps(
     set_: SetOpt = None, force: ForceOpt = False, executor: ExecutorOpt = None,
     workers: WorkersOpt = None, fail_fast: FailFastOpt = False, seed: SeedOpt = None,
     num: Annotated[int | None, typer.Option("--num", help="robot grasps kept per object (m)")] = None,
-    source: Annotated[str | None, typer.Option("--source", help="mesh | complete: surface the contacts are sampled on")] = None,
+    source: Annotated[str | None, typer.Option("--source", help="mesh | complete | partial: what contacts and collisions are computed on (robot.source)")] = None,
     gripper: Annotated[str | None, typer.Option("--gripper", help="gripper description id (default robotiq_2f85)")] = None,
     friction: Annotated[float | None, typer.Option("--friction", help="friction coefficient of the cone test")] = None,
     catalog: CatalogOpt = None,

@@ -105,8 +105,11 @@ class RegionConfig:
 class RobotConfig:
     gripper: str = opt("robotiq_2f85", "gripper description id (datagen/gripper.py registry)")
     num: int = opt(200, "robot grasps kept per object (m)", low=1, high=100_000)
-    source: str = opt("mesh", "surface to sample contacts on: the repaired mesh or the completed cloud PC^c",
-                      choices=("mesh", "complete"))
+    source: str = opt("mesh", "what the grasps see: mesh (contacts and collisions on the repaired mesh), complete "
+                              "(contacts and collisions on the completed cloud PC^c of completion.h5, no mesh: "
+                              "perception-fed) or partial (both on the raw cloud of views.h5 view complete.view "
+                              "with camera-facing PCA normals, as complete.method=partial makes it); the table "
+                              "is the object's resting pose either way", choices=("mesh", "complete", "partial"))
     friction: float = opt(0.5, "friction coefficient of the antipodal cone test (half-angle atan(mu))", low=0.01, high=2.0)
     max_candidates: int = opt(200_000, "candidate poses built at most per object before giving up", low=10)
     n_points: int = opt(256, "points in the gripper cloud PC^g", low=7, high=100_000)

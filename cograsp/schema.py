@@ -11,9 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 SCHEMA_MAJOR = 1
-SCHEMA_MINOR = 3  # 1.1: hands.h5 object_in_hand_mm (two-way penetration); 1.2: region.h5;
+SCHEMA_MINOR = 4  # 1.1: hands.h5 object_in_hand_mm (two-way penetration); 1.2: region.h5;
 # 1.3: hands.h5 held (hold test); completion.h5 view, model, model_sha256, normals (completion
-# methods other than oracle)
+# methods other than oracle); 1.4: robot.h5 contacts, collision (perception-fed robot grasps)
 SCHEMA = f"cograsp/{SCHEMA_MAJOR}.{SCHEMA_MINOR}"
 
 # Root attributes every file carries (DESIGN.md "Data").
@@ -170,7 +170,12 @@ ROBOT = FileKind(
     ),
     attrs={"gripper_id": "gripper description id", "outcome": "ok | shortfall | no_grasp_fits",
            "message": "a sentence on the outcome", "n_candidates": "contact pairs sampled",
-           "n_checked": "candidates that reached the full collision check", "source": "mesh | complete",
+           "n_checked": "candidates that reached the full collision check",
+           "source": "robot.source: mesh | complete | partial (written as cloud before cograsp/1.4 "
+                     "for complete)",
+           "contacts": "where the contacts were sampled: mesh | cloud (since cograsp/1.4)",
+           "collision": "what the gripper was collision-checked against: mesh (the repaired volume) | "
+                        "cloud (a signed distance estimated from the cloud; since cograsp/1.4)",
            "friction": "friction coefficient of the cone test",
            "params": "JSON of the sampler's effective parameters",
            "resting_pose_index": "index of the resting pose used (0: the most probable)"},

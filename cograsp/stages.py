@@ -54,7 +54,8 @@ class Stage:
     reads_for: str | None = None
     # what else the output depends on, beyond its config and input files: "module:function",
     # fn(cfg) -> str (e.g. the sha256 of the model file it loads); part of the config hash, so a
-    # retrained or upgraded model makes the stage's files stale
+    # retrained or upgraded model makes the stage's files stale. fn(cfg) -> None: nothing more
+    # under this config (the hash is then what it would be without a fingerprint)
     fingerprint: str | None = None
 
     def reads_of(self, cfg: Config | None) -> tuple[str, ...]:
@@ -138,7 +139,9 @@ def config_hash(cfg: Config, stage: Stage, members: tuple[str, ...] = ()) -> str
     parts: dict[str, Any] = {"sections": cfg.hash_of(*stage.sections), "seed": cfg.run.seed,
                              "members": list(members)}
     if stage.fingerprint is not None:  # only then, so other stages' hashes stay as they were
-        parts["fingerprint"] = _import(stage.fingerprint)(cfg)
+        fingerprint = _import(stage.fingerprint)(cfg)
+        if fingerprint is not None:
+            parts["fingerprint"] = fingerprint
     return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:16]
 
 

@@ -16,7 +16,12 @@ def robot_stage(ctx: UnitContext) -> Product:
     """Sample robot grasps against the table in the object's most probable resting pose; when
     no grasp fits there (a large box lying flat: its thickness is vertical, its other sides
     exceed the stroke), try the next resting poses in order of probability, as a person
-    setting the object down for the robot would. The pose used is stored with the grasps."""
+    setting the object down for the robot would. The pose used is stored with the grasps.
+
+    ``robot.source``: mesh samples contacts on the repaired volume and checks collisions
+    against it; complete and partial (perception-fed: what a robot with a depth camera has)
+    take both from a cloud (:func:`robot_cloud`) and never use the mesh, only the resting
+    poses for the table."""
     import numpy as np
 
     from cograsp.datagen.gripper import load_gripper
@@ -25,12 +30,16 @@ def robot_stage(ctx: UnitContext) -> Product:
 
     rec = ObjectRecord.from_arrays(*ctx.read("object"))
     cfg = ctx.cfg.robot
-    points = normals = None
-    if cfg.source == "complete":
-        cloud, _ = ctx.read("completion")
-        points, normals = cloud["points"].astype(float), cloud["normals"].astype(float)
     gripper = load_gripper(cfg.gripper)
-    sdf = VoxelSDF.from_mesh(rec.volume_vertices, rec.volume_faces)
+    if cfg.source == "mesh":
+        vertices, faces, points, normals = rec.volume_vertices, rec.volume_faces, None, None
+        sdf = VoxelSDF.from_mesh(rec.volume_vertices, rec.volume_faces)
+    else:
+        from cograsp.datagen.hand_grasps import cloud_sdf
+
+        vertices = faces = None
+        points, normals = robot_cloud(ctx)
+        sdf = cloud_sdf(points, normals)  # built once for every resting pose tried
     poses = [rec.world_from_object] + [p for p in rec.resting_poses
                                        if not np.allclose(p, rec.world_from_object)]
     # another resting pose is used only when it offers a real choice of grasps, not a few
@@ -39,7 +48,7 @@ def robot_stage(ctx: UnitContext) -> Product:
     tried, chosen = [], None
     for index, world_from_object in enumerate(poses):
         grasps = sample_robot_grasps(
-            rec.volume_vertices, rec.volume_faces, world_from_object, gripper, cfg.num,
+            vertices, faces, world_from_object, gripper, cfg.num,
             ctx.rng(f"rest-{index}"), points=points, normals=normals, friction=cfg.friction,
             max_candidates=cfg.max_candidates, sdf=sdf)
         tried.append(f"{grasps.outcome}:{len(grasps)}")
@@ -48,6 +57,11 @@ def robot_stage(ctx: UnitContext) -> Product:
             break
         if index == 0:
             primary = (index, world_from_object, grasps)
+            if cfg.source != "mesh" and grasps.stats["n_fit"] == 0:
+                # no antipodal pair of the cloud fits the stroke: the table cannot change that,
+                # and a cloud's pair search costs seconds per pose (mesh runs keep trying, as
+                # they always have, so their files stay as they were)
+                break
         elif len(grasps) >= enough:
             chosen = (index, world_from_object, grasps)
             break
@@ -64,14 +78,63 @@ def robot_stage(ctx: UnitContext) -> Product:
     arrays["world_from_object"] = np.asarray(world_from_object, np.float64)
     attrs = {"gripper_id": grasps.gripper_id, "outcome": grasps.outcome, "message": message,
              "n_candidates": int(grasps.n_candidates), "n_checked": int(grasps.n_checked),
-             "source": grasps.source, "friction": float(cfg.friction),
+             "source": cfg.source, "contacts": grasps.source,
+             "collision": grasps.params["collision"], "friction": float(cfg.friction),
              "resting_pose_index": index, "params": json.dumps(grasps.params, default=float)}
     return Product(arrays, attrs, {"timings": grasps.stats, "tried": tried})
 
 
+def robot_cloud(ctx: UnitContext) -> tuple[np.ndarray, np.ndarray]:
+    """The cloud a perception-fed robot grasps from (``robot.source`` complete or partial):
+    points and outward unit normals, (N, 3) float64 each, object frame, metres.
+
+    complete: PC^c of completion.h5. partial: view ``complete.view`` of views.h5 as the
+    ``partial`` completion method makes it (:func:`cograsp.datagen.completion.complete_partial`:
+    thinned to ``complete.n_points``, PCA normals turned towards that view's camera). A
+    partial view has no back side: there the cloud field reads whatever the nearest seen
+    normals vote (docs/gripper.md)."""
+    cfg = ctx.cfg
+    if cfg.robot.source == "complete":
+        cloud, _ = ctx.read("completion")
+        return cloud["points"].astype(float), cloud["normals"].astype(float)
+    from cograsp.datagen.completion import complete_partial
+    from cograsp.errors import DataError
+
+    arrays, _ = ctx.read("views")
+    offsets = arrays["cloud/offsets"]
+    view, n_views = cfg.complete.view, len(offsets) - 1
+    if not 0 <= view < n_views:
+        raise DataError(f"{ctx.unit}: complete.view = {view}, but views.h5 has {n_views} views "
+                        "(robot.source = partial)")
+    pts = arrays["cloud/points_in_object"][offsets[view]:offsets[view + 1]]
+    points, normals = complete_partial(
+        "partial", pts, arrays["world_from_object"], arrays["cameras/world_from_camera"][view],
+        cfg.complete.n_points, ctx.rng("partial-cloud"), object_id=f"{ctx.unit} (view {view})")
+    return points.astype(float), normals.astype(float)
+
+
+def robot_reads(cfg) -> tuple[str, ...]:
+    """File kinds the robot stage reads: views for robot.source = partial, else the object and
+    its completion (mesh runs keep reading completion.h5, as they always have, so their
+    upstream and freshness do not change)."""
+    return ("object", "views") if cfg.robot.source == "partial" else ("object", "completion")
+
+
+def robot_fingerprint(cfg) -> str | None:
+    """What robot.h5 depends on outside the robot section: for robot.source = partial, the view
+    and point count of the complete section it borrows (None otherwise, so the other sources'
+    config hashes stay as they were)."""
+    if cfg.robot.source != "partial":
+        return None
+    return json.dumps({"view": cfg.complete.view, "n_points": cfg.complete.n_points})
+
+
 register(Stage(name="robot-grasps", kind="robot", sections=("robot",), reads=("object", "completion"),
                compute="cograsp.datagen.grasps:robot_stage",
-               help="robot gripper grasp candidates with width, contacts and quality"))
+               reads_for="cograsp.datagen.grasps:robot_reads",
+               fingerprint="cograsp.datagen.grasps:robot_fingerprint",
+               help="robot gripper grasp candidates with width, contacts and quality (robot.source: "
+                    "from the mesh, or perception-fed from the completed or the partial cloud)"))
 
 
 # -- the human grasp region the hands are steered to -------------------------------------------

@@ -36,7 +36,8 @@ away from the centroid flip in concave parts and there the cloud SDF reads insid
 (``docs/gripper.md``).
 5. **Diversity.** Survivors are kept in sampling order unless a kept grasp is closer than
    ``dedup_translation_m`` *and* ``dedup_rotation_rad`` (a half-turn about ``a`` is the same
-   parallel-jaw grasp), until ``num`` are kept or the budget is spent.
+   parallel-jaw grasp), until ``num`` are kept or the budget is spent (with cloud contacts,
+   also once ``CLOUD_EXHAUST_DRAWS`` draws per cloud point found no pair within the stroke).
 6. **Quality** (robot-only): the antipodal angle and the Ferrari–Canny epsilon of two soft-finger
    contacts (:func:`ferrari_canny_epsilon`); ``quality`` is epsilon.
 
@@ -93,6 +94,10 @@ DEFAULT_PATCH_RADIUS_M = 0.005
 SNAP_TOLERANCE_PITCHES = 1.5  # a snapped exit point may move at most this far (pitches)
 CULL_SLACK_PITCHES = 2.0  # link-sphere culling allows this much SDF error (pitches)
 CHUNK = 256  # candidates per collision-check chunk (memory: CHUNK x points x 3)
+# Cloud contacts: a point's exit (its partner) is fixed by the cloud, so once this many draws
+# per cloud point found no pair within the stroke (each point missed with probability e^-8)
+# the search stops rather than spend the whole surface-point budget (a partial view: seconds).
+CLOUD_EXHAUST_DRAWS = 8
 OUTCOMES = ("ok", "shortfall", "no_grasp_fits")
 
 
@@ -121,7 +126,8 @@ class RobotGrasps:
     outcome : "ok" | "shortfall" | "no_grasp_fits"
     message : str                  one human sentence about the outcome
     params : dict                  effective parameters (JSON-serialisable)
-    stats : dict                   timings (s) and counters of this run; not deterministic
+    stats : dict                   timings (s) and counters of this run (n_pairs, n_fit:
+                                   antipodal pairs found, within the stroke); not deterministic
     """
 
     poses: np.ndarray
@@ -357,6 +363,8 @@ def sample_robot_grasps(
     n_kept = n_candidates = n_checked = n_drawn = n_pairs = n_fit = n_no_exit = 0
     min_antipodal_width = math.inf
     while n_kept < num and n_candidates < max_candidates and n_drawn < max_surface_points:
+        if source == "cloud" and n_fit == 0 and n_drawn >= CLOUD_EXHAUST_DRAWS * len(cloud.points):
+            break  # no point of the cloud has a partner within the stroke
         k = min(batch, max_surface_points - n_drawn)
         n_drawn += k
         if source == "mesh":
@@ -481,6 +489,8 @@ def sample_robot_grasps(
             "sdf_points": float(checker.n_sdf_points),
             "epsilon_s": epsilon_s,
             "obstacle_s": checker.obstacle_seconds,
+            "n_pairs": float(n_pairs),  # antipodal contact pairs found
+            "n_fit": float(n_fit),  # ... of which within the stroke
         },
     )
 
