@@ -288,9 +288,10 @@ def sample_robot_grasps(
     MeshError
         An empty or non-watertight volume (from the SDF build).
     """
-    has_volume = volume_vertices is not None or volume_faces is not None
-    vertices = np.asarray(volume_vertices if has_volume else np.zeros((0, 3)), np.float64)
-    faces = np.asarray(volume_faces if has_volume else np.zeros((0, 3)), np.int64)
+    has_volume = volume_vertices is not None and volume_faces is not None
+    none = np.zeros((0, 3))  # cloud-only mode (a lone None is reported by _validate)
+    vertices = np.asarray(none if volume_vertices is None else volume_vertices, np.float64)
+    faces = np.asarray(none if volume_faces is None else volume_faces, np.int64)
     world_from_object = np.asarray(world_from_object, np.float64)
     _validate(locals())
     if has_volume and len(faces) == 0:

@@ -7,7 +7,9 @@ collision checker.
 
 from __future__ import annotations
 
+import json
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -16,11 +18,13 @@ import trimesh
 
 from cograsp.datagen.gripper import load_gripper
 from cograsp.datagen.robot_grasps import (
+    DEFAULT_OBSTACLE_MARGIN_M,
     CollisionChecker,
     antipodal_angles,
     collision_free_ref,
     ferrari_canny_epsilon,
     ferrari_canny_epsilon_ref,
+    obstacle_free_ref,
     poses_from_contacts,
     sample_robot_grasps,
 )
@@ -424,3 +428,289 @@ def test_invalid_parameters_are_reported_together(box, robotiq):
             np.random.default_rng(0),
             points=mesh.vertices,
         )
+
+
+# -- cloud-only mode, obstacles and perception-fed stage runs ---------------------------------
+
+
+def _box_sdf(points: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """Exact signed distance (negative inside) to an origin-centred box of half-extents half."""
+    q = np.abs(points) - half
+    return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
+
+
+def _cylinder_sdf(points: np.ndarray, radius: float, half_height: float) -> np.ndarray:
+    """Exact signed distance to an origin-centred cylinder about z (the 48-gon trimesh builds
+    is within 0.06 mm of it)."""
+    q = np.stack(
+        [np.linalg.norm(points[:, :2], axis=1) - radius, np.abs(points[:, 2]) - half_height], 1
+    )
+    return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
+
+
+@pytest.mark.parametrize("shape", ["box", "cylinder"])
+def test_cloud_only_grasps_are_collision_free_against_the_true_shape(shape, robotiq):
+    """No mesh: the collision field is estimated from the cloud (face normals as a perfect
+    normal estimate). Measured (2026-12-18): every one of 40 grasps of the box and of the
+    cylinder keeps its gripper points outside the true shape (closest 2.8 mm and 1.7 mm)."""
+    if shape == "box":
+        half = np.array([0.025, 0.025, 0.05])
+        mesh = trimesh.creation.box(extents=2 * half)
+    else:
+        mesh = trimesh.creation.cylinder(radius=0.025, height=0.10, sections=48)
+    pose = _resting(mesh)
+    points, faces = trimesh.sample.sample_surface_even(mesh, 2000, seed=0)
+    normals = mesh.face_normals[faces]
+    r = sample_robot_grasps(
+        None, None, pose, robotiq, 30, np.random.default_rng(0), points=points, normals=normals
+    )
+    assert r.outcome == "ok" and len(r) == 30, r.message
+    assert r.source == "cloud" and r.params["collision"] == "cloud"
+    # epsilon's torque reference: the cloud centroid and its farthest point
+    centroid = points.mean(axis=0)
+    expected = np.linalg.norm(points - centroid, axis=1).max()
+    assert r.params["torque_length_m"] == pytest.approx(expected, rel=1e-12)
+    # contacts are cloud points
+    d = np.linalg.norm(r.contacts.reshape(-1, 1, 3) - points[None], axis=2).min(axis=1)
+    assert d.max() < 1e-12
+    # the true signed distance of every checked gripper point
+    pts = robotiq.posed_points(r.poses, r.openings, r.params["collision_points"]).reshape(-1, 3)
+    true = _box_sdf(pts, half) if shape == "box" else _cylinder_sdf(pts, 0.025, 0.05)
+    closest = true.reshape(len(r), -1).min(axis=1)
+    assert np.mean(closest >= -0.002) >= 0.95, np.sort(closest)[:5]
+    z = pts @ pose[2, :3] + pose[2, 3]
+    assert z.min() >= r.params["table_clearance_m"] - 1e-6  # the table needs no mesh
+    check_grasps(r, mesh, pose, robotiq, np.random.default_rng(11), n_check=4)
+
+
+def _wall(x: float, spacing: float = 0.0025):
+    """Obstacle points on the plane x = const, y in [-0.08, 0.08], z in [-0.05, 0.15] (object
+    frame of the box fixture, whose table is at z = -0.05): a neighbour standing beside it."""
+    y = np.arange(-0.08, 0.08 + 1e-9, spacing)
+    z = np.arange(-0.05, 0.15 + 1e-9, spacing)
+    yy, zz = np.meshgrid(y, z, indexing="ij")
+    pts = np.stack([np.full(yy.size, x), yy.ravel(), zz.ravel()], axis=1)
+    return pts, (y[0], z[0], spacing, len(y), len(z))
+
+
+def _wall_distance(points: np.ndarray, x: float, grid) -> np.ndarray:
+    """Distance of points (n, 3) to the nearest wall point, by the grid's arithmetic (the
+    nearest point of a regular grid is the rounded, clipped index): no KD-tree."""
+    y0, z0, spacing, ny, nz = grid
+    iy = np.clip(np.round((points[:, 1] - y0) / spacing), 0, ny - 1)
+    iz = np.clip(np.round((points[:, 2] - z0) / spacing), 0, nz - 1)
+    nearest = np.stack([np.full(len(points), x), y0 + iy * spacing, z0 + iz * spacing], axis=1)
+    return np.linalg.norm(points - nearest, axis=1)
+
+
+def test_an_obstacle_wall_removes_the_grasps_that_pass_through_it(box, box_grasps, robotiq):
+    mesh, pose = box
+    x = 0.045  # 2 cm beside the box's +x face
+    wall, grid = _wall(x)
+    margin = DEFAULT_OBSTACLE_MARGIN_M
+    n_points = box_grasps.params["collision_points"]
+
+    def near_wall(r) -> np.ndarray:
+        pts = robotiq.posed_points(r.poses, r.openings, n_points)  # (m, k, 3)
+        d = _wall_distance(pts.reshape(-1, 3), x, grid).reshape(len(r), -1).min(axis=1)
+        beyond = (pts[..., 0] > x).any(axis=1)  # through the wall (it spans the gripper's reach)
+        return (d < margin) | beyond
+
+    free = sample_robot_grasps(
+        mesh.vertices, mesh.faces, pose, robotiq, 60, np.random.default_rng(0)
+    )
+    assert near_wall(free).sum() >= 5  # without obstacles, many grasps reach past x = 4.5 cm
+    r = sample_robot_grasps(
+        mesh.vertices, mesh.faces, pose, robotiq, 60, np.random.default_rng(0), obstacles=wall
+    )
+    assert r.outcome == "ok" and len(r) == 60, r.message
+    assert not near_wall(r).any()
+    assert r.params["obstacle_margin_m"] == margin and r.params["n_obstacle_points"] == len(wall)
+    check_grasps(r, mesh, pose, robotiq, np.random.default_rng(12), n_check=4)
+
+
+def test_far_or_no_obstacles_leave_mesh_mode_as_it_was(box, box_grasps, robotiq):
+    mesh, pose = box
+    assert box_grasps.params["collision"] == "mesh"
+    far = np.random.default_rng(0).uniform(9.0, 10.0, (50, 3))
+    for obstacles in (far, np.zeros((0, 3))):
+        r = sample_robot_grasps(
+            mesh.vertices,
+            mesh.faces,
+            pose,
+            robotiq,
+            60,
+            np.random.default_rng(0),
+            obstacles=obstacles,
+        )
+        for name, value in box_grasps.to_arrays().items():
+            np.testing.assert_array_equal(r.to_arrays()[name], value, err_msg=name)
+
+
+def test_obstacle_check_equals_the_brute_force_reference(box, robotiq):
+    mesh, pose = box
+    sdf = VoxelSDF.from_mesh(mesh.vertices, mesh.faces)
+    rng = np.random.default_rng(13)
+    n = 40
+    z = rng.uniform(-0.04, 0.04, n)
+    c1 = np.stack([np.full(n, -0.025), rng.uniform(-0.02, 0.02, n), z], axis=1)
+    c2 = c1 + np.array([0.05, 0, 0])
+    theta = rng.uniform(0, 2 * np.pi, (n, 1))
+    openings = rng.uniform(0.055, 0.08, n)
+    poses = poses_from_contacts(robotiq, c1, c2, theta, openings)
+    poses[:, :3, 3] += rng.normal(scale=0.01, size=(n, 3))
+    # a cluster of points beside the box: some grippers reach it, some do not
+    obstacles = rng.normal(scale=0.015, size=(200, 3)) + np.array([0.0, 0.07, 0.02])
+    margin = 0.004
+    # obstacles alone (table and object never hit): the KD-tree path vs brute force
+    only = CollisionChecker(
+        robotiq, sdf, pose, -10.0, -10.0, 1024, obstacles=obstacles, obstacle_margin=margin
+    )
+    fast = only.free(poses, openings)
+    slow = obstacle_free_ref(robotiq, obstacles, poses, openings, margin, 1024)
+    np.testing.assert_array_equal(fast, slow)
+    assert fast.any() and not fast.all()
+    # the whole check with table, object and obstacles
+    full = CollisionChecker(
+        robotiq, sdf, pose, 0.002, 0.001, 1024, obstacles=obstacles, obstacle_margin=margin
+    )
+    ref = collision_free_ref(
+        robotiq,
+        sdf,
+        pose,
+        poses,
+        openings,
+        0.002,
+        0.001,
+        1024,
+        obstacles=obstacles,
+        obstacle_margin=margin,
+    )
+    np.testing.assert_array_equal(full.free(poses, openings), ref)
+    assert (
+        ref.sum()
+        < (collision_free_ref(robotiq, sdf, pose, poses, openings, 0.002, 0.001, 1024)).sum()
+    )
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (
+            {"obstacles": np.array([[0.0, 0.1, 0.0], [np.nan, 0.0, 0.0]])},
+            r"1 of 2 obstacle points are not finite \(first: row 1\)",
+        ),
+        ({"obstacles": np.zeros((5, 2))}, r"obstacles must be \(K, 3\) points, got \(5, 2\)"),
+        ({"obstacles": np.zeros(3)}, r"obstacles must be \(K, 3\) points, got \(3,\)"),
+        ({"obstacle_margin_m": -0.001}, "obstacle_margin_m must be >= 0"),
+    ],
+)
+def test_bad_obstacles_are_config_errors(box, robotiq, kwargs, message):
+    mesh, pose = box
+    with pytest.raises(ConfigError, match=message):
+        sample_robot_grasps(
+            mesh.vertices, mesh.faces, pose, robotiq, 1, np.random.default_rng(0), **kwargs
+        )
+
+
+def test_no_volume_needs_a_cloud(box, robotiq):
+    mesh, pose = box
+    with pytest.raises(ConfigError, match="without a volume .* give the cloud"):
+        sample_robot_grasps(None, None, pose, robotiq, 1, np.random.default_rng(0))
+    with pytest.raises(ConfigError, match="both volume_vertices and volume_faces"):
+        sample_robot_grasps(
+            mesh.vertices,
+            None,
+            pose,
+            robotiq,
+            1,
+            np.random.default_rng(0),
+            points=mesh.vertices,
+            normals=mesh.vertex_normals,
+        )
+
+
+@pytest.fixture(scope="module")
+def rendered_run(tmp_path_factory):
+    """A tiny run with one built-in object, its record and two rendered views (no grasps)."""
+    from cograsp.config import build_config
+    from cograsp.run import RunFolder
+    from cograsp.stages import run_stages
+
+    root = tmp_path_factory.mktemp("cloud_robot") / "run"
+    cfg = build_config(preset="tiny", sets=["run.executor=serial"])
+    summaries = run_stages(RunFolder(root), ["render"], ["builtin/screwdriver-0"], cfg)
+    assert all(not s.failed for s in summaries)
+    return root
+
+
+@pytest.mark.parametrize("source", ["partial", "complete"])
+def test_robot_grasps_command_from_the_cloud_alone(source, rendered_run, tmp_path):
+    """robot.source partial / complete: the stage grasps from a cloud and collides against it,
+    and robot.h5 says so. A single raw view sees one side of the object: no antipodal pair
+    (measured on 12 views of the tiny built-ins), so partial records "no grasp fits"."""
+    import h5py
+    from typer.testing import CliRunner
+
+    from cograsp.cli import app
+    from cograsp.run import RunFolder
+    from cograsp.store import validate_file
+
+    run = tmp_path / "run"
+    shutil.copytree(rendered_run, run)
+    res = CliRunner().invoke(
+        app,
+        [
+            "robot-grasps",
+            "--run",
+            str(run),
+            "--objects",
+            "builtin/screwdriver-0",
+            "--preset",
+            "tiny",
+            "--executor",
+            "serial",
+            "--source",
+            source,
+            "--num",
+            "4",
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    folder = RunFolder(run)
+    path = folder.path("builtin/screwdriver-0", "robot")
+    assert validate_file(path) == []
+    with h5py.File(path) as f:
+        attrs = dict(f.attrs)
+        m = len(f["poses"])
+    assert (
+        attrs["source"] == source and attrs["contacts"] == "cloud" and attrs["collision"] == "cloud"
+    )
+    assert json.loads(attrs["params"])["collision"] == "cloud"
+    # partial reads the views and needs no completion; complete made one
+    assert folder.path("builtin/screwdriver-0", "completion").is_file() == (source == "complete")
+    if source == "complete":
+        assert attrs["outcome"] == "ok" and m == 4, attrs["message"]
+    else:
+        assert attrs["outcome"] in ("ok", "shortfall", "no_grasp_fits")
+
+
+def test_partial_source_reads_views_and_hashes_the_view_it_uses():
+    import dataclasses
+
+    from cograsp.config import build_config
+    from cograsp.stages import STAGES, config_hash, upstream
+
+    cfg = {
+        s: build_config(preset="tiny", sets=[f"robot.source={s}"])
+        for s in ("mesh", "complete", "partial")
+    }
+    assert upstream(["robot-grasps"], cfg["partial"]) == ["objects", "render", "robot-grasps"]
+    assert upstream(["robot-grasps"], cfg["complete"]) == ["objects", "complete", "robot-grasps"]
+    assert upstream(["robot-grasps"], cfg["mesh"]) == ["objects", "complete", "robot-grasps"]
+    stage = STAGES["robot-grasps"]
+    bare = dataclasses.replace(stage, fingerprint=None)
+    for s in ("mesh", "complete"):  # their config hashes are what they were before partial
+        assert config_hash(cfg[s], stage) == config_hash(cfg[s], bare)
+    other_view = build_config(preset="tiny", sets=["robot.source=partial", "complete.view=1"])
+    assert config_hash(other_view, stage) != config_hash(cfg["partial"], stage)
