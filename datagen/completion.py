@@ -46,6 +46,7 @@ from cograsp.errors import ConfigError, DataError
 METHODS = ("oracle", "partial", "symmetry", "learned")
 SCALE_M = 0.1  # constant normalisation scale: metres per normalised unit
 NORMAL_K = 16  # neighbours of a PCA normal
+SEEN_DISTANCE_M = 0.003  # a completed point this close to a view point lies on the seen surface
 F_THRESHOLD_M = 0.01  # F-score distance threshold (1 cm)
 
 
@@ -169,6 +170,23 @@ def estimate_normals(points: np.ndarray, k: int = NORMAL_K, *, toward: np.ndarra
     flip = np.einsum("ni,ni->n", normals, ref) < 0
     normals[flip] *= -1
     return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+
+
+def face_camera(points: np.ndarray, normals: np.ndarray, seen: np.ndarray, camera: np.ndarray,
+                within: float = SEEN_DISTANCE_M) -> np.ndarray:
+    """``normals`` (n, 3) with those of the ``points`` (n, 3) lying within ``within`` metres of
+    a ``seen`` point (the view's own, (p, 3)) flipped to face ``camera`` (3,): a surface the
+    camera saw has its outward side towards the camera. This fixes the orientation where the
+    centroid rule fails, e.g. the inside of a mug seen from above (its normals point into the
+    cavity, towards the centroid)."""
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(points, np.float64)
+    out = np.array(normals, np.float64)
+    d, _ = cKDTree(np.asarray(seen, np.float64)).query(p)
+    flip = (d <= within) & (np.einsum("ni,ni->n", out, np.asarray(camera, np.float64) - p) < 0)
+    out[flip] *= -1
+    return out
 
 
 # -- metrics ---------------------------------------------------------------------------------
@@ -404,14 +422,14 @@ def complete_partial(method: str, points_in_object: np.ndarray, world_from_objec
         normals = estimate_normals(pts, toward=camera_in_view)
     elif method == "symmetry":
         pts = thin(mirror_completion(p_view), n, rng)
-        normals = estimate_normals(pts)
+        normals = face_camera(pts, estimate_normals(pts), p_view, camera_in_view)
     elif method == "learned":
         if net is None:
             raise ConfigError("the learned completion needs a checkpoint (net=...)")
         pts = learned_completion(net, p_view, n, rng)
         if merge_view:
             pts = thin(np.concatenate([pts, thin(p_view, n, rng)]), n, rng)
-        normals = estimate_normals(pts)
+        normals = face_camera(pts, estimate_normals(pts), p_view, camera_in_view)
     else:
         raise ConfigError(f"unknown completion method {method!r} (known: {', '.join(METHODS)})")
     object_from_view = np.linalg.inv(view_from_object)

@@ -34,12 +34,9 @@ def robot_stage(ctx: UnitContext) -> Product:
     if cfg.source == "mesh":
         vertices, faces, points, normals = rec.volume_vertices, rec.volume_faces, None, None
         sdf = VoxelSDF.from_mesh(rec.volume_vertices, rec.volume_faces)
-    else:
-        from cograsp.datagen.hand_grasps import cloud_sdf
-
-        vertices = faces = None
+    else:  # the cloud is checked against the gripper's link hulls (no field)
+        vertices = faces = sdf = None
         points, normals = robot_cloud(ctx)
-        sdf = cloud_sdf(points, normals)  # built once for every resting pose tried
     poses = [rec.world_from_object] + [p for p in rec.resting_poses
                                        if not np.allclose(p, rec.world_from_object)]
     # another resting pose is used only when it offers a real choice of grasps, not a few

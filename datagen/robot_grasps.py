@@ -56,8 +56,9 @@ import numpy as np
 import trimesh
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
+from cograsp.datagen.cloud_collision import CloudCollision
 from cograsp.datagen.gripper import Gripper
-from cograsp.datagen.sdf import VoxelSDF
+from cograsp.datagen.sdf import DEFAULT_PITCH_M, VoxelSDF
 from cograsp.errors import ConfigError, MeshError
 
 # ---------------------------------------------------------------------------------------------
@@ -289,6 +290,7 @@ def sample_robot_grasps(
         An empty or non-watertight volume (from the SDF build).
     """
     has_volume = volume_vertices is not None and volume_faces is not None
+    cloud_check = None
     none = np.zeros((0, 3))  # cloud-only mode (a lone None is reported by _validate)
     vertices = np.asarray(none if volume_vertices is None else volume_vertices, np.float64)
     faces = np.asarray(none if volume_faces is None else volume_faces, np.int64)
@@ -308,11 +310,11 @@ def sample_robot_grasps(
         center = np.asarray(volume.center_mass, np.float64)
         length = float(np.linalg.norm(vertices - center, axis=1).max())
     else:
+        # No mesh: unless a field is given, the object check is the cloud against the gripper
+        # links' hulls (datagen/cloud_collision.py); a field estimated from the cloud's normals
+        # fails on walls thinner than the point spacing (the mug: every grasp rejected).
         if sdf is None:
-            # lazy: the cloud field lives beside the hand sampler, which imports torch
-            from cograsp.datagen.hand_grasps import cloud_sdf
-
-            sdf = cloud_sdf(cloud_points, cloud_normals)
+            cloud_check = CloudCollision(gripper, cloud_points, collision_margin_m)
         sdf_build_s = time.perf_counter() - start_time
         # No mesh: the centroid of the (evenly sampled) cloud stands in for the centre of mass.
         center = cloud_points.mean(axis=0)
@@ -322,7 +324,8 @@ def sample_robot_grasps(
     max_width = gripper.stroke_m - width_margin_m
     if max_contact_offset_m is None:
         max_contact_offset_m = DEFAULT_CONTACT_OFFSET_FRACTION * gripper.pad_half_length_m
-    min_width = max(min_width_m, gripper.min_opening_m - width_margin_m, sdf.pitch)
+    pitch = DEFAULT_PITCH_M if sdf is None else sdf.pitch  # resolution of the contact search
+    min_width = max(min_width_m, gripper.min_opening_m - width_margin_m, pitch)
     params = {
         "friction": friction,
         "n_approach": n_approach,
@@ -339,8 +342,8 @@ def sample_robot_grasps(
         "cone_edges": cone_edges,
         "max_contact_offset_m": max_contact_offset_m,
         "torque_length_m": length,
-        "sdf_pitch_m": sdf.pitch,
-        "collision": "mesh" if has_volume else "cloud",
+        "sdf_pitch_m": pitch,
+        "collision": "mesh" if has_volume else "cloud" if cloud_check is not None else "cloud-sdf",
     }
     if obstacle_points is not None:
         params["obstacle_margin_m"] = obstacle_margin_m
@@ -356,6 +359,7 @@ def sample_robot_grasps(
         collision_points,
         obstacles=obstacle_points,
         obstacle_margin=obstacle_margin_m,
+        cloud=cloud_check,
     )
 
     kept: dict[str, list[np.ndarray]] = {
@@ -370,11 +374,11 @@ def sample_robot_grasps(
         n_drawn += k
         if source == "mesh":
             p1, n1 = _sample_surface(vertices, faces, k, rng)
-            p2, n2, found = _exit_points_sdf(sdf, p1, n1, gripper.stroke_m + sdf.pitch)
+            p2, n2, found = _exit_points_sdf(sdf, p1, n1, gripper.stroke_m + pitch)
         else:
             idx = rng.integers(0, len(cloud.points), size=k)
             p1, n1 = cloud.points[idx], cloud.normals[idx]
-            p2, n2, found = cloud.exit_points(idx, gripper.stroke_m + sdf.pitch)
+            p2, n2, found = cloud.exit_points(idx, gripper.stroke_m + pitch)
         n_no_exit += int((~found).sum())
         p1, n1, p2, n2 = p1[found], n1[found], p2[found], n2[found]
         axis = p2 - p1
@@ -705,7 +709,9 @@ class _Cloud:
         along = -np.einsum("ij,ij->i", rel, n[src])  # distance along the inward ray
         lateral = np.linalg.norm(rel + along[:, None] * n[src], axis=1)
         facing = np.einsum("ij,ij->i", self.normals[dst], -n[src]) > 0
-        good = (along > self.tube) & (lateral <= self.tube) & facing
+        # a partner at least half a spacing deep: walls thinner than the spacing (a mug's rim,
+        # 4-6 mm, at 6 mm spacing) still pair up; same-side neighbours fail ``facing``
+        good = (along > self.tube / 3.0) & (lateral <= self.tube) & facing
         best = np.full(len(idx), np.inf)
         np.minimum.at(best, src[good], along[good])
         found = np.isfinite(best)
@@ -828,8 +834,11 @@ class CollisionChecker:
         *,
         obstacles: np.ndarray | None = None,
         obstacle_margin: float = DEFAULT_OBSTACLE_MARGIN_M,
+        cloud: CloudCollision | None = None,
     ):
-        self.gripper, self.sdf = gripper, sdf
+        if sdf is None and cloud is None:
+            raise ConfigError("CollisionChecker: give the object's field (sdf) or its cloud check")
+        self.gripper, self.sdf, self.cloud = gripper, sdf, cloud
         self.obstacle_margin = float(obstacle_margin)
         has_obstacles = obstacles is not None and len(obstacles) > 0
         self.obstacle_tree = cKDTree(np.asarray(obstacles, np.float64)) if has_obstacles else None
@@ -908,6 +917,22 @@ class CollisionChecker:
     def _free_chunk(self, object_from_gripper: np.ndarray, openings: np.ndarray) -> np.ndarray:
         object_from_link = object_from_gripper[:, None] @ self.gripper.link_transforms(openings)
         ok = self._lowest(object_from_link) >= self.clearance
+        if self.cloud is not None:  # cloud-only mode: cloud points against the link hulls
+            tic = time.perf_counter()
+            rows = np.flatnonzero(ok)
+            ok[rows] = self.cloud.free(object_from_gripper[rows], openings[rows])
+            self.sdf_seconds += time.perf_counter() - tic
+            self.n_sdf_points = self.cloud.n_queries
+        else:
+            self._object_free(object_from_link, ok)
+        if self.obstacle_tree is not None:
+            tic = time.perf_counter()
+            ok &= self._obstacle_free(object_from_link, ok)
+            self.obstacle_seconds += time.perf_counter() - tic
+        return ok
+
+    def _object_free(self, object_from_link: np.ndarray, ok: np.ndarray) -> None:
+        """Clear ``ok`` (m,) bool where a checked gripper point has SDF below the margin."""
         # Object: per link, candidates whose link sphere may touch the object.
         slack = CULL_SLACK_PITCHES * self.sdf.pitch
         for (link, _), pts in zip(self.groups, self.points_t, strict=True):
@@ -929,11 +954,6 @@ class CollisionChecker:
             hit = self.sdf.any_below_xyz(posed[:, 0], posed[:, 1], posed[:, 2], self.margin)
             self.sdf_seconds += time.perf_counter() - tic
             ok[rows[hit]] = False
-        if self.obstacle_tree is not None:
-            tic = time.perf_counter()
-            ok &= self._obstacle_free(object_from_link, ok)
-            self.obstacle_seconds += time.perf_counter() - tic
-        return ok
 
     def _obstacle_free(self, object_from_link: np.ndarray, todo: np.ndarray) -> np.ndarray:
         """(m,) bool: no checked gripper point of the candidates ``todo`` (m,) bool within

@@ -22,6 +22,7 @@ from cograsp.datagen.completion import (
     completion_metrics_ref,
     denormalise,
     estimate_normals,
+    face_camera,
     load_completion_net,
     mirror_completion,
     normalise,
@@ -218,3 +219,23 @@ def test_complete_command_learned_and_partial_from_a_rendered_view(tmp_path, tin
     res = runner.invoke(app, ["complete", "--run", str(run), "--objects", "builtin/box-0", "--preset", "tiny",
                               "--executor", "serial", "--method", "partial", "--view", "5"])
     assert res.exit_code == 1 and "builtin/box-0: complete.view = 5, but views.h5 has 2 views" in res.output
+
+
+def test_seen_normals_face_the_camera_inside_a_bowl():
+    """The inside of a bowl seen from above: the centroid rule points its normals down (away
+    from the centroid above them); face_camera turns the seen ones up, towards the camera."""
+    rng = np.random.default_rng(0)
+
+    def bowl(n):  # the lower hemisphere's band, radius 5 cm, uniform in area
+        u, w = rng.uniform(0, 2 * np.pi, n), rng.uniform(0.2, 1.0, n)
+        return 0.05 * np.stack([np.sqrt(1 - w**2) * np.cos(u), np.sqrt(1 - w**2) * np.sin(u), -w], 1)
+
+    inner, seen = bowl(1500), bowl(6000)  # the completed cloud and the view's denser points
+    true = -inner / np.linalg.norm(inner, axis=1, keepdims=True)  # into the bowl: up and inwards
+    camera = np.array([0.0, 0.0, 0.4])
+    naive = estimate_normals(inner)
+    fixed = face_camera(inner, naive, seen, camera)
+    assert np.mean(np.einsum("ij,ij->i", naive, true) > 0) < 0.2
+    assert np.mean(np.einsum("ij,ij->i", fixed, true) > 0) > 0.95
+    far = face_camera(inner, naive, seen + [0.0, 0.0, 1.0], camera)  # nothing seen nearby
+    np.testing.assert_array_equal(far, naive)
