@@ -55,6 +55,7 @@ MAX_OBJECT_POINTS = 20_000  # partial-cloud points kept (a seeded random subset)
 MIN_OBJECT_POINTS = 32  # fewer masked pixels with depth than this: nothing to complete
 MAX_DEPTH_M = 10.0  # a median masked depth above this is not metres (likely millimetres)
 MIN_DEPTH_M = 0.05
+INFER_HAND_ROUNDS = 2  # hand synthesis rounds at most (hands.rounds is for datasets)
 INTRINSICS_KEYS = ("fx", "fy", "cx", "cy", "width", "height")
 FRAMES = ("object", "camera", "base")
 STEPS = ("lift and find the table", "complete", "predict the human region", "synthesise hands",
@@ -419,7 +420,8 @@ class Inference:
         poses = {f: self.poses(f) for f in frames}
         out = []
         for rank, j in enumerate(self.ranking):
-            out.append({"rank": rank, "candidate": int(j), "c_hat": float(self.scores[j]),
+            c_hat = float(self.scores[j])
+            out.append({"rank": rank, "candidate": int(j), "c_hat": None if np.isnan(c_hat) else c_hat,
                         "quality": float(self.robot.quality[j]), "width_m": float(self.robot.widths[j]),
                         "opening_m": float(self.robot.openings[j]),
                         **{f"{f}_from_gripper": poses[f][j].round(6).tolist() for f in frames}})
@@ -585,9 +587,9 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
         region_points=points[region] if region.any() else None, prior=h.prior,
         max_penetration_mm=h.max_penetration_mm, max_object_in_hand_mm=h.max_object_in_hand_mm,
         min_contacts=h.min_contacts, betas_scale=h.betas_scale, steps=h.steps,
-        batch=min(h.batch, max(16, 4 * n_hands)), rounds=h.rounds)
-    if hands.n_accepted == 0:
-        raise DataError(f"no hand grasp of the completed object was accepted ({hands.message})")
+        # a robot waits for these: a small batch and at most INFER_HAND_ROUNDS rounds; with no
+        # hand accepted the candidates are ranked by quality (info ranked_by says so)
+        batch=min(h.batch, max(16, 4 * n_hands)), rounds=min(h.rounds, INFER_HAND_ROUNDS))
     timings["hands_s"] = time.perf_counter() - t
 
     # 7. robot candidates from the cloud, against the cloud, the table and the clutter
@@ -602,7 +604,15 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
     # 8. the pruning net
     t = step("score with the pruning net")
     m = len(robot.poses)
-    if m:
+    ranked_by = "c_hat"
+    if m and hands.n_accepted == 0:  # nothing to be compatible with: robot quality alone
+        ranked_by = "quality (no predicted hand was accepted)"
+        eligible = quality_gate(robot.quality, cfg.select.quality_share)
+        scores = np.full(m, np.nan, np.float32)
+        pair_scores = np.zeros((m, 0), np.float32)
+        order = np.argsort(-np.asarray(robot.quality), kind="stable")
+        ranking = order[eligible[order]]
+    elif m:
         model = load_model(ckpt)
         g = gripper_points(gripper, robot.poses, robot.openings, n=r.n_points).astype(np.float32)
         hp = np.asarray(hands.vertices)[:, hand_point_ids(hand_model, h.n_points)].astype(np.float32)
@@ -630,7 +640,7 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
         "n_partial": int(len(partial)), "n_obstacles": int(len(obstacles)),
         "robot_outcome": robot.outcome, "robot_message": robot.message, "n_candidates": int(m),
         "hands_outcome": hands.outcome, "hands_message": hands.message,
-        "n_hands": int(hands.n_accepted), "aggregate": cfg.select.aggregate,
+        "n_hands": int(hands.n_accepted), "ranked_by": ranked_by, "aggregate": cfg.select.aggregate,
         "quality_share": float(cfg.select.quality_share), "seed": int(seed),
         "frames": {"object": "table-aligned: origin on the table under the object, z up, x the "
                              "horizontal part of the camera's optical axis",

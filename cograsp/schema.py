@@ -312,7 +312,8 @@ INFERENCE = FileKind(
         Dataset("robot/openings", "f8", ("M",), "gripper opening at the grasp, metres"),
         Dataset("robot/widths", "f8", ("M",), "object width between the contacts, metres"),
         Dataset("robot/quality", "f8", ("M",), "robot-only quality (Ferrari-Canny epsilon)"),
-        Dataset("robot/scores", "f4", ("M",), "pruning-net score c-hat, aggregated over the hands"),
+        Dataset("robot/scores", "f4", ("M",), "pruning-net score c-hat, aggregated over the hands (NaN when no "
+                "predicted hand was accepted: info ranked_by says the ranking is by quality then)", allow_nan=True),
         Dataset("robot/pair_scores", "f4", ("M", "H"), "c-hat of every (candidate, hand) pair"),
         Dataset("robot/ranking", "i8", ("R",), "candidate rows, best first (those the quality gate admits)"),
         Dataset("hands/vertices", "f4", ("H", "V", 3), "the predicted human grasps' hand surfaces", "object"),

@@ -95,12 +95,12 @@ class CloudCollision:
         for link, field in enumerate(self.links.fields):
             t = frame_from_link[:, link]
             centres = np.einsum("mij,j->mi", t[:, :3, :3], self.links.centres[link]) + t[:, :3, 3]
-            near = self.tree.query_ball_point(centres, self.links.radii[link] + self.margin)
-            counts = np.fromiter((len(n) for n in near), np.int64, count=m)
-            if not counts.any():
+            # every (pose, cloud point) pair within the link's bounding sphere, as flat arrays
+            pairs = cKDTree(centres).sparse_distance_matrix(
+                self.tree, self.links.radii[link] + self.margin, output_type="ndarray")
+            if len(pairs) == 0:
                 continue
-            owner = np.repeat(np.arange(m), counts)
-            idx = np.fromiter((i for n in near for i in n), np.int64, count=int(counts.sum()))
+            owner, idx = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
             # link frame: p_link = R^T (p - t)
             rel = self.points[idx] - t[owner, :3, 3]
             p_link = np.einsum("nji,nj->ni", t[owner, :3, :3], rel)

@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from itertools import combinations
 from typing import Any
 
@@ -686,6 +686,7 @@ class _Cloud:
     normals: np.ndarray
     tree: cKDTree
     tube: float  # radius around a ray within which a cloud point counts as on it
+    _exit_tables: dict = field(default_factory=dict)  # max_length -> every point's partner
 
     @classmethod
     def of(cls, points: np.ndarray, normals: np.ndarray) -> _Cloud:
@@ -695,7 +696,20 @@ class _Cloud:
 
     def exit_points(self, idx: np.ndarray, max_length: float):
         """For cloud points idx (k,): the nearest cloud point along the inward ray whose
-        normal faces along the ray. Returns points (k, 3), normals (k, 3), found (k,)."""
+        normal faces along the ray. Returns points (k, 3), normals (k, 3), found (k,).
+
+        The partner depends on the point alone, so every point's is found once (on the first
+        call for a ``max_length``, :meth:`exit_points_ref` over the whole cloud) and looked up."""
+        table = self._exit_tables.get(max_length)
+        if table is None:
+            parts = [self.exit_points_ref(np.arange(s, min(s + CHUNK, len(self.points))), max_length)
+                     for s in range(0, len(self.points), CHUNK)]
+            table = self._exit_tables[max_length] = tuple(np.concatenate(a) for a in zip(*parts, strict=True))
+        points, normals, found = table
+        return points[idx], normals[idx], found[idx]
+
+    def exit_points_ref(self, idx: np.ndarray, max_length: float):
+        """:meth:`exit_points` computed for idx directly (the reference; it fills the table)."""
         p, n = self.points[idx], self.normals[idx]
         lists = self.tree.query_ball_point(p, max_length)
         counts = np.array([len(x) for x in lists])

@@ -544,3 +544,75 @@ def test_hand_stage_hold_test_keeps_only_held_hands(tiny_run, tmp_path):
     assert json.loads(attrs["hold_params"])["max_displacement_m"] == 0.02
     assert attrs["outcome"] == ("ok" if attrs["n_held"] >= 6 else "shortfall")
     assert validate_file(path) == []
+
+
+def test_infer_round_trips_on_a_rendered_scene(tiny_run, tmp_path):
+    """`cograsp infer` on the tiny run's cluttered scene, first from the scene, then from the
+    files a camera would give (16-bit PNG depth in mm, PNG mask, intrinsics and camera_from_base
+    JSON): valid files, consistent frames, the table under the object, grasps at the object."""
+    from PIL import Image
+
+    from cograsp.store import validate_file
+
+    scene = tiny_run / "scenes" / "scene-000"
+    arrays, attrs = read_file(scene / "scene.h5", "scene")
+    ids = json.loads(attrs["object_ids"])
+    oid = "builtin/screwdriver-0"
+    key = ids.index(oid) + 1
+    small = ["--robot-grasps", "16", "--hands", "2", "--set", "hands.steps=40", "--checkpoint", str(tiny_run)]
+    out = tmp_path / "from-scene"
+    res = invoke("--quiet", "infer", "--scene", str(scene), "--instance", oid, "--out", str(out), *small,
+                 "--rerun", f"save:{tmp_path / 'infer.rrd'}")
+    assert res.exit_code == 0, res.output
+    assert validate_file(out / "inference.h5") == []
+    assert (tmp_path / "infer.rrd").stat().st_size > 0
+    inf, inf_attrs = read_file(out / "inference.h5", "inference")
+    doc = json.loads((out / "grasps.json").read_text())
+    assert len(doc["grasps"]) == len(inf["robot/ranking"]) > 0, doc["robot_message"]
+    c_hat = [g["c_hat"] for g in doc["grasps"]]
+    assert c_hat == sorted(c_hat, reverse=True) and all(0 <= c <= 1 for c in c_hat)
+    # frames: the scene's world is the base; the table found is its z = 0, up is its +z
+    base_from_object = inf["base_from_object"]
+    assert np.allclose(base_from_object[:3, 2], [0, 0, 1], atol=0.02)
+    assert abs(base_from_object[2, 3]) < 0.005
+    world_from_camera = arrays["cameras/world_from_camera"][0]
+    np.testing.assert_allclose(world_from_camera @ inf["camera_from_object"], base_from_object, atol=1e-9)
+    np.testing.assert_allclose(inf["robot/poses_in_base"], base_from_object @ inf["robot/poses"], atol=1e-9)
+    first = doc["grasps"][0]
+    np.testing.assert_allclose(first["base_from_gripper"], inf["robot/poses_in_base"][first["candidate"]], atol=1e-5)
+    # the grasps close on the screwdriver where it lies (its settled pose in the scene)
+    rec = ObjectRecord.load(tiny_run / "objects" / oid / "object.h5")
+    world_from_object = arrays["world_from_object"][key - 1]
+    mesh_in_world = rec.volume_vertices @ world_from_object[:3, :3].T + world_from_object[:3, 3]
+    from cograsp.datagen.gripper import load_gripper
+
+    gripper = load_gripper(inf_attrs["gripper_id"])
+    ranked = inf["robot/ranking"]
+    tips = (inf["robot/poses_in_base"][ranked, :3, 3]
+            + gripper.depth(inf["robot/openings"][ranked])[:, None] * inf["robot/poses_in_base"][ranked, :3, 2])
+    from scipy.spatial import cKDTree
+
+    assert np.median(cKDTree(mesh_in_world).query(tips)[0]) < 0.02
+    # the same frame from files, as a camera driver writes them
+    depth_mm = np.round(arrays["depth"][0] * 1000).astype(np.uint16)
+    Image.fromarray(depth_mm).save(tmp_path / "depth.png")
+    Image.fromarray(arrays["segmentation"][0].clip(0).astype(np.uint8)).save(tmp_path / "mask.png")
+    k = arrays["cameras/intrinsics"]
+    (tmp_path / "k.json").write_text(json.dumps({"fx": k[0, 0], "fy": k[1, 1], "cx": k[0, 2], "cy": k[1, 2],
+                                                  "width": int(attrs["width"]), "height": int(attrs["height"])}))
+    (tmp_path / "cb.json").write_text(json.dumps(np.linalg.inv(world_from_camera).tolist()))
+    files = ["--depth", str(tmp_path / "depth.png"), "--intrinsics", str(tmp_path / "k.json"),
+             "--mask", str(tmp_path / "mask.png"), "--camera-from-base", str(tmp_path / "cb.json")]
+    res = invoke("--quiet", "infer", *files, "--instance", str(key), "--out", str(tmp_path / "from-files"), *small)
+    assert res.exit_code == 0, res.output
+    again, _ = read_file(tmp_path / "from-files" / "inference.h5", "inference")
+    np.testing.assert_allclose(again["base_from_object"], base_from_object, atol=0.005)
+    # one clear error per bad input, nothing written
+    Image.fromarray(np.zeros((10, 10), np.uint8)).save(tmp_path / "small.png")
+    bad = list(files)
+    bad[bad.index("--mask") + 1] = str(tmp_path / "small.png")
+    res = invoke("infer", *bad, "--instance", str(key), "--out", str(tmp_path / "bad"), *small)
+    assert res.exit_code == 1 and "mask is 10 x 10 pixels" in res.output
+    assert not (tmp_path / "bad").exists()
+    res = invoke("infer", "--out", str(tmp_path / "bad"), "--depth", str(tmp_path / "depth.png"))
+    assert res.exit_code == 1 and "missing --intrinsics, --mask" in res.output

@@ -714,3 +714,17 @@ def test_partial_source_reads_views_and_hashes_the_view_it_uses():
         assert config_hash(cfg[s], stage) == config_hash(cfg[s], bare)
     other_view = build_config(preset="tiny", sets=["robot.source=partial", "complete.view=1"])
     assert config_hash(other_view, stage) != config_hash(cfg["partial"], stage)
+
+
+def test_cloud_exit_lookup_equals_the_direct_search():
+    from cograsp.datagen.robot_grasps import _Cloud
+
+    mesh = trimesh.creation.cylinder(radius=0.02, height=0.08, sections=32)
+    points, faces = trimesh.sample.sample_surface_even(mesh, 1500, seed=4)
+    cloud = _Cloud.of(points, mesh.face_normals[faces])
+    idx = np.random.default_rng(5).integers(0, len(points), 300)
+    fast = cloud.exit_points(idx, 0.09)
+    ref = cloud.exit_points_ref(idx, 0.09)
+    np.testing.assert_array_equal(fast[2], ref[2])
+    assert fast[2].mean() > 0.9
+    np.testing.assert_allclose(fast[0][fast[2]], ref[0][ref[2]])
