@@ -7,7 +7,7 @@ For every scene of the run (``RUN/scenes/*``; the main job renders two at 640 x 
 it runs :func:`cograsp.infer.infer_frame` with the run's pruning net (``RUN/training/
 checkpoints/best.pt``) at the issue's setting (m = 200 robot candidates, 4 hands) and prints
 seconds per step (table fit, completion, region, hands, robot grasps, scoring), the total, the
-candidates and ranked grasps found, and how far the table-aligned frame's up axis is from the
+candidates and ranked grasps found, the predicted hands accepted (0: ranked by quality), and how far the table-aligned frame's up axis is from the
 scene's (degrees). Medians over all frames come last, beside the 5 s target. Timings are wall
 clock on this machine as it is (torch's default threads); run it on a quiet machine.
 """
@@ -44,7 +44,7 @@ def main() -> None:
     cfg = build_config(explicit={"robot": {"num": args.robot_grasps}})  # as `cograsp infer` does
     steps = ("table_s", "complete_s", "region_s", "hands_s", "robot_s", "score_s", "total_s")
     print(f"{'frame':44s} " + " ".join(f"{s.removesuffix('_s'):>8s}" for s in steps)
-          + f" {'cand':>5s} {'ranked':>6s} {'up err':>7s}")
+          + f" {'cand':>5s} {'ranked':>6s} {'hands':>5s} {'up err':>7s}")
     rows = []
     for scene in scenes:
         arrays, attrs = read_file(scene / "scene.h5", "scene")
@@ -58,10 +58,11 @@ def main() -> None:
                 up_true = frame.camera_from_base[:3, 2]
                 up_err = float(np.degrees(np.arccos(np.clip(inf.camera_from_object[:3, 2] @ up_true, -1, 1))))
                 row = {"frame": f"{scene.name} v{view} {ids[key - 1]}", **inf.timings,
-                       "candidates": len(inf.robot.poses), "ranked": len(inf.ranking), "up_err_deg": up_err}
+                       "candidates": len(inf.robot.poses), "ranked": len(inf.ranking),
+                       "hands": int(inf.info["n_hands"]), "up_err_deg": up_err}
                 rows.append(row)
                 print(f"{row['frame']:44s} " + " ".join(f"{row[s]:8.2f}" for s in steps)
-                      + f" {row['candidates']:5d} {row['ranked']:6d} {up_err:7.3f}", flush=True)
+                      + f" {row['candidates']:5d} {row['ranked']:6d} {row['hands']:5d} {up_err:7.3f}", flush=True)
     if not rows:
         raise SystemExit("no object had enough visible pixels")
     med = {s: statistics.median(r[s] for r in rows) for s in steps}

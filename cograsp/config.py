@@ -111,6 +111,8 @@ class RobotConfig:
                               "with camera-facing PCA normals, as complete.method=partial makes it); the table "
                               "is the object's resting pose either way", choices=("mesh", "complete", "partial"))
     friction: float = opt(0.5, "friction coefficient of the antipodal cone test (half-angle atan(mu))", low=0.01, high=2.0)
+    cloud_tolerance_mm: float = opt(2.0, "complete/partial sources: a cloud point collides only deeper than this inside "
+                                         "a gripper link (a completion is noisy; docs/gripper.md)", low=0.0, high=20.0)
     max_candidates: int = opt(200_000, "candidate poses built at most per object before giving up", low=10)
     n_points: int = opt(256, "points in the gripper cloud PC^g", low=7, high=100_000)
 

@@ -598,6 +598,7 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
     gripper = load_gripper(r.gripper)
     robot = sample_robot_grasps(None, None, np.eye(4), gripper, r.num, rng, points=points,
                                 normals=normals, friction=r.friction, max_candidates=r.max_candidates,
+                                cloud_tolerance_m=r.cloud_tolerance_mm / 1000.0,
                                 obstacles=obstacles if len(obstacles) else None)
     timings["robot_s"] = time.perf_counter() - t
 

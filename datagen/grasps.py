@@ -47,7 +47,8 @@ def robot_stage(ctx: UnitContext) -> Product:
         grasps = sample_robot_grasps(
             vertices, faces, world_from_object, gripper, cfg.num,
             ctx.rng(f"rest-{index}"), points=points, normals=normals, friction=cfg.friction,
-            max_candidates=cfg.max_candidates, sdf=sdf)
+            max_candidates=cfg.max_candidates, sdf=sdf,
+            cloud_tolerance_m=0.0 if points is None else cfg.cloud_tolerance_mm / 1000.0)
         tried.append(f"{grasps.outcome}:{len(grasps)}")
         if index == 0 and grasps.outcome != "no_grasp_fits":
             chosen = (index, world_from_object, grasps)

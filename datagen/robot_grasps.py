@@ -202,6 +202,7 @@ def sample_robot_grasps(
     dedup_rotation_rad: float = DEFAULT_DEDUP_ROTATION_RAD,
     table_clearance_m: float = DEFAULT_TABLE_CLEARANCE_M,
     collision_margin_m: float = DEFAULT_COLLISION_MARGIN_M,
+    cloud_tolerance_m: float = 0.0,
     width_margin_m: float = DEFAULT_WIDTH_MARGIN_M,
     max_contact_offset_m: float | None = None,
     min_width_m: float = DEFAULT_MIN_WIDTH_M,
@@ -266,6 +267,10 @@ def sample_robot_grasps(
     sdf : VoxelSDF, optional
         A prebuilt field of the same volume (mesh mode) or cloud (cloud-only mode), built
         here when omitted.
+    cloud_tolerance_m : float
+        Cloud-only mode: an object cloud point collides only when it lies deeper than this
+        inside a gripper link's hull (less the margin): a completed cloud is noisy (the learned
+        completion's Chamfer-L1 is about 3 mm), and at 0 its stray points reject most grasps.
     obstacles : (K, 3) float, optional
         Points of other objects seen around this one (clutter), object frame, metres; not the
         object's own points and not the table (``table_clearance_m`` handles it). A candidate
@@ -314,7 +319,7 @@ def sample_robot_grasps(
         # links' hulls (datagen/cloud_collision.py); a field estimated from the cloud's normals
         # fails on walls thinner than the point spacing (the mug: every grasp rejected).
         if sdf is None:
-            cloud_check = CloudCollision(gripper, cloud_points, collision_margin_m)
+            cloud_check = CloudCollision(gripper, cloud_points, collision_margin_m - cloud_tolerance_m)
         sdf_build_s = time.perf_counter() - start_time
         # No mesh: the centroid of the (evenly sampled) cloud stands in for the centre of mass.
         center = cloud_points.mean(axis=0)
@@ -345,6 +350,8 @@ def sample_robot_grasps(
         "sdf_pitch_m": pitch,
         "collision": "mesh" if has_volume else "cloud" if cloud_check is not None else "cloud-sdf",
     }
+    if cloud_check is not None:
+        params["cloud_tolerance_m"] = cloud_tolerance_m
     if obstacle_points is not None:
         params["obstacle_margin_m"] = obstacle_margin_m
         params["n_obstacle_points"] = len(obstacle_points)
@@ -538,6 +545,7 @@ def _validate(args: dict[str, Any]) -> None:
         "collision_margin_m",
         "patch_radius_m",
         "obstacle_margin_m",
+        "cloud_tolerance_m",
     ):
         if not args[name] >= 0:
             problems.append(f"{name} must be >= 0, got {args[name]}")
