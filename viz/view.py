@@ -366,10 +366,11 @@ def infer_blueprint() -> Any:
     the ranking and the depth image."""
     rrb = require("rerun.blueprint", extra="viz")
 
-    def view(name: str, *hidden: str) -> Any:
+    def view(name: str, *hidden: str) -> Any:  # the depth image is for the 2-D panel only
         return rrb.Spatial3DView(
             name=name, origin=rl.WORLD,
-            contents=["+ $origin/**", *[f"- {path}/**" for path in hidden]],
+            contents=["+ $origin/**", f"- {rl.INFER}/camera/image/depth",
+                      *[f"- {path}/**" for path in hidden]],
             eye_controls=rrb.EyeControls3D(position=EYE_POSITION, look_target=EYE_TARGET,
                                            eye_up=(0.0, 0.0, 1.0)))
 
