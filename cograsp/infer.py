@@ -72,10 +72,7 @@ def load_depth(path: str | Path) -> np.ndarray:
     if not path.is_file():
         raise DataError(f"{path}: depth image not found")
     if path.suffix.lower() == ".npy":
-        try:
-            depth = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise DataError(f"{path}: not a readable .npy array: {exc}") from None
+        depth = _read_npy(path)
         if depth.dtype.kind not in "fiu":
             raise DataError(f"{path}: depth must be numeric, got dtype {depth.dtype}")
         if depth.dtype.kind in "iu":
@@ -96,10 +93,7 @@ def load_mask(path: str | Path) -> np.ndarray:
     if not path.is_file():
         raise DataError(f"{path}: instance mask not found")
     if path.suffix.lower() == ".npy":
-        try:
-            mask = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise DataError(f"{path}: not a readable .npy array: {exc}") from None
+        mask = _read_npy(path)
     else:
         mask = _read_png(path)
     if mask.ndim != 2:
@@ -107,6 +101,13 @@ def load_mask(path: str | Path) -> np.ndarray:
     if mask.dtype.kind not in "biu":
         raise DataError(f"{path}: an instance mask must hold integer ids, got dtype {mask.dtype}")
     return np.asarray(mask, np.int64)
+
+
+def _read_npy(path: Path) -> np.ndarray:
+    try:
+        return np.load(path, allow_pickle=False)  # no pickles: an array file only
+    except (OSError, ValueError) as exc:
+        raise DataError(f"{path}: not a readable .npy array: {exc}") from None
 
 
 def _read_png(path: Path) -> np.ndarray:

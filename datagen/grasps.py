@@ -289,7 +289,7 @@ def hands_stage(ctx: UnitContext) -> Product:
         "region_vertices": hands.region_vertices, "energy": hands.energy,
     }
     arrays = {k: (v.astype(np.float32) if v.dtype.kind == "f" else v) for k, v in arrays.items()}
-    n_region_points = len(region) if cfg.source == "complete" and region_source != "none" else 0
+    n_region_points = len(region) if cfg.source == "complete" and region is not None else 0
     attrs = {"hand_model": hand_model_id(model), "prior": bool(hands.prior),
              "region_used": bool(hands.region_used), "region_source": region_source,
              "source": cfg.source, "region_points": int(n_region_points),

@@ -704,3 +704,9 @@ def test_hand_stage_on_the_completed_cloud(tmp_path):
         assert attrs["region_source"] == "none" and attrs["region_points"] == 0
     assert not attrs["region_oracle"]
     assert len(arrays["vertices"]) == attrs["n_accepted"] >= 1
+    # an object annotated "held anywhere" under hands.region auto: nothing steers, nothing breaks
+    auto = build_config(base=cfg, sets=["hands.region=auto"])
+    summaries = run_stages(run, ["hand-grasps"], ["builtin/box-0"], auto, executor="serial")
+    assert all(not s.failed for s in summaries), [s.failed for s in summaries]
+    _, box_attrs = read_file(RunFolder(run.root).path("builtin/box-0", "hands"), "hands")
+    assert box_attrs["region_source"] == "anywhere" and box_attrs["region_points"] == 0

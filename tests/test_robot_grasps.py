@@ -384,15 +384,19 @@ def test_antipodal_angles_by_hand():
     assert antipodal_angles(contacts, normals)[0] == pytest.approx(tilt)
 
 
+def _box_side_pairs(rng: np.random.Generator, n: int):
+    """n contact pairs across the 5 cm box fixture's x faces and random approach angles."""
+    z = rng.uniform(-0.04, 0.04, n)
+    c1 = np.stack([np.full(n, -0.025), rng.uniform(-0.02, 0.02, n), z], axis=1)
+    return c1, c1 + np.array([0.05, 0, 0]), rng.uniform(0, 2 * np.pi, (n, 1))
+
+
 def test_collision_checker_equals_reference(box, robotiq):
     mesh, pose = box
     sdf = VoxelSDF.from_mesh(mesh.vertices, mesh.faces)
     rng = np.random.default_rng(10)
     n = 40
-    z = rng.uniform(-0.04, 0.04, n)
-    c1 = np.stack([np.full(n, -0.025), rng.uniform(-0.02, 0.02, n), z], axis=1)
-    c2 = c1 + np.array([0.05, 0, 0])
-    theta = rng.uniform(0, 2 * np.pi, (n, 1))
+    c1, c2, theta = _box_side_pairs(rng, n)
     openings = np.full(n, 0.06)
     poses = poses_from_contacts(robotiq, c1, c2, theta, openings)
     poses[:, :3, 3] += rng.normal(scale=0.01, size=(n, 3))  # some collide with the box
@@ -552,10 +556,7 @@ def test_obstacle_check_equals_the_brute_force_reference(box, robotiq):
     sdf = VoxelSDF.from_mesh(mesh.vertices, mesh.faces)
     rng = np.random.default_rng(13)
     n = 40
-    z = rng.uniform(-0.04, 0.04, n)
-    c1 = np.stack([np.full(n, -0.025), rng.uniform(-0.02, 0.02, n), z], axis=1)
-    c2 = c1 + np.array([0.05, 0, 0])
-    theta = rng.uniform(0, 2 * np.pi, (n, 1))
+    c1, c2, theta = _box_side_pairs(rng, n)
     openings = rng.uniform(0.055, 0.08, n)
     poses = poses_from_contacts(robotiq, c1, c2, theta, openings)
     poses[:, :3, 3] += rng.normal(scale=0.01, size=(n, 3))
