@@ -89,8 +89,8 @@ def robot_cloud(ctx: UnitContext) -> tuple[np.ndarray, np.ndarray]:
     complete: PC^c of completion.h5. partial: view ``complete.view`` of views.h5 as the
     ``partial`` completion method makes it (:func:`cograsp.datagen.completion.complete_partial`:
     thinned to ``complete.n_points``, PCA normals turned towards that view's camera). A
-    partial view has no back side: there the cloud field reads whatever the nearest seen
-    normals vote (docs/gripper.md)."""
+    partial view has no back side, so most of its points find no antipodal partner
+    (docs/gripper.md)."""
     cfg = ctx.cfg
     if cfg.robot.source == "complete":
         cloud, _ = ctx.read("completion")

@@ -29,11 +29,13 @@ Algorithm (:func:`sample_robot_grasps`, details and defaults in ``docs/gripper.m
 
 **Collision target.** With a mesh (``volume_vertices``/``volume_faces``) the SDF is the repaired
 volume's (``collision = "mesh"``). Without one (cloud-only mode, what a robot with a depth camera
-has) it is estimated from the cloud with outward normals (:func:`cloud_sdf`, ``collision =
-"cloud"``), the epsilon torques are about the cloud centroid and scaled by the largest distance
-of a cloud point from it. Such a field is only as good as the normals: PCA normals oriented
-away from the centroid flip in concave parts and there the cloud SDF reads inside-out
-(``docs/gripper.md``).
+has) the cloud is checked against the gripper: no cloud point within the margin (less
+``cloud_tolerance_m``) of any link's convex hull (:mod:`cograsp.datagen.cloud_collision`,
+``collision = "cloud"``); the epsilon torques are about the cloud centroid and scaled by the
+largest distance of a cloud point from it. A field estimated from the cloud's normals, the first
+version, called the space beside walls thinner than the point spacing "inside" and rejected
+every grasp of a mug (``docs/gripper.md``); one can still be passed as ``sdf=``
+(``collision = "cloud-sdf"``).
 5. **Diversity.** Survivors are kept in sampling order unless a kept grasp is closer than
    ``dedup_translation_m`` *and* ``dedup_rotation_rad`` (a half-turn about ``a`` is the same
    parallel-jaw grasp), until ``num`` are kept or the budget is spent (with cloud contacts,
@@ -221,8 +223,8 @@ def sample_robot_grasps(
     volume_vertices : (V, 3) float or None; volume_faces : (F, 3) int or None
         The repaired watertight volume, object frame, metres: the collision check, the centre
         of mass and the torque length use it (``params["collision"] = "mesh"``). Both None
-        (cloud-only mode, needs ``points``/``normals``): the collision field is
-        :func:`cloud_sdf` of the cloud, the centre its centroid, the torque length the largest
+        (cloud-only mode, needs ``points``/``normals``): the cloud is checked against the
+        gripper's link hulls, the centre is its centroid, the torque length the largest
         distance of a cloud point from it (``params["collision"] = "cloud"``).
     world_from_object : (4, 4) float
         Resting pose on the table whose top is world ``z = 0``.
