@@ -580,19 +580,26 @@ def test_infer_round_trips_on_a_rendered_scene(tiny_run, tmp_path):
     np.testing.assert_allclose(inf["robot/poses_in_base"], base_from_object @ inf["robot/poses"], atol=1e-9)
     first = doc["grasps"][0]
     np.testing.assert_allclose(first["base_from_gripper"], inf["robot/poses_in_base"][first["candidate"]], atol=1e-5)
-    # the grasps close on the screwdriver where it lies (its settled pose in the scene)
-    rec = ObjectRecord.load(tiny_run / "objects" / oid / "object.h5")
-    world_from_object = arrays["world_from_object"][key - 1]
-    mesh_in_world = rec.volume_vertices @ world_from_object[:3, :3].T + world_from_object[:3, 3]
+    # the grasps close on the screwdriver where it lies (its settled pose in the scene), not on
+    # its neighbours: the pad-centre midpoints are nearest to it (contacts may sit up to 15 mm
+    # towards the fingertips, and the completion of a 160 x 120 view is rough)
+    from scipy.spatial import cKDTree
+
     from cograsp.datagen.gripper import load_gripper
 
     gripper = load_gripper(inf_attrs["gripper_id"])
     ranked = inf["robot/ranking"]
     tips = (inf["robot/poses_in_base"][ranked, :3, 3]
             + gripper.depth(inf["robot/openings"][ranked])[:, None] * inf["robot/poses_in_base"][ranked, :3, 2])
-    from scipy.spatial import cKDTree
-
-    assert np.median(cKDTree(mesh_in_world).query(tips)[0]) < 0.02
+    distance = []
+    for i, other in enumerate(ids):
+        rec = ObjectRecord.load(tiny_run / "objects" / other / "object.h5")
+        world_from_object = arrays["world_from_object"][i]
+        mesh_in_world = rec.volume_vertices @ world_from_object[:3, :3].T + world_from_object[:3, 3]
+        distance.append(cKDTree(mesh_in_world).query(tips)[0])
+    distance = np.stack(distance)
+    assert np.mean(distance.argmin(axis=0) == key - 1) >= 0.9
+    assert np.median(distance[key - 1]) < 0.03
     # the same frame from files, as a camera driver writes them
     depth_mm = np.round(arrays["depth"][0] * 1000).astype(np.uint16)
     Image.fromarray(depth_mm).save(tmp_path / "depth.png")
