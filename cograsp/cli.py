@@ -764,7 +764,7 @@ def infer(
         frame = scene_frame(scene, view, instance)
         if camera_from_base is not None:
             frame = CameraFrame(frame.depth, frame.intrinsics, frame.mask,
-                                load_transform(camera_from_base), frame.source)
+                                load_transform(camera_from_base), frame.source, frame.object_id)
         if checkpoint is None:
             checkpoint = (scene if scene.is_dir() else scene.parent).parent.parent
     else:
@@ -819,6 +819,9 @@ def infer(
                           f"{1000 * rec['width_m']:.1f}", " ".join(f"{v:+.3f}" for v in cam[j][:3, 3]))
         out.print(table)
         out.print(" ".join(f"{k.removesuffix('_s')} {v:.2f} s" for k, v in result.timings.items()))
+        if result.info["checkpoint_saw_object"]:
+            console.print(f"[yellow]note:[/] the pruning net trained on {escape(frame.object_id)} (or chose "
+                          "its checkpoint with it): its c_hat flatter it", highlight=False)
         out.print(f"wrote {h5} and {js}")
 
 

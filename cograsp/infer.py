@@ -254,6 +254,7 @@ class CameraFrame:
     mask: np.ndarray
     camera_from_base: np.ndarray | None = None
     source: str = ""
+    object_id: str = ""  # known for a rendered scene: lets the output say whether the net saw it
 
 
 def scene_frame(scene: str | Path, view: int, instance: int | str) -> CameraFrame:
@@ -287,7 +288,8 @@ def scene_frame(scene: str | Path, view: int, instance: int | str) -> CameraFram
     seg = arrays["segmentation"][view]
     camera_from_world = np.linalg.inv(arrays["cameras/world_from_camera"][view])
     return CameraFrame(np.asarray(arrays["depth"][view], np.float64), intr, seg == key,
-                       camera_from_world, source=f"{path} view {view} instance {key} ({ids[key - 1]})")
+                       camera_from_world, source=f"{path} view {view} instance {key} ({ids[key - 1]})",
+                       object_id=ids[key - 1])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -477,7 +479,7 @@ class Inference:
 # ---------------------------------------------------------------------------------------------
 def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | Path,
           camera_from_base: np.ndarray | None = None, cfg: Config | None = None,
-          n_hands: int = 4, seed: int = 0, source: str = "",
+          n_hands: int = 4, seed: int = 0, source: str = "", object_id: str = "",
           progress: Callable[[str], None] | None = None) -> Inference:
     """Ranked human-aware robot grasps of the masked object in one depth image.
 
@@ -493,6 +495,8 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
     n_hands : predicted human grasps (the paper's selection uses a few)
     seed : every random draw derives from it
     progress : called with each step's name as it starts
+    object_id : the object's id when known (a rendered scene): the output then says whether
+        the pruning net's training saw it (``info["checkpoint_saw_object"]``: its ĉ flatter it)
 
     Raises DataError / ConfigError for bad input (one message per problem found first).
     """
@@ -632,7 +636,8 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
     from cograsp.store import sha256_file
 
     info = {
-        "source": source, "checkpoint": str(ckpt), "checkpoint_sha256": sha256_file(ckpt),
+        "source": source, "object_id": object_id, "checkpoint_saw_object": _net_saw(ckpt, object_id),
+        "checkpoint": str(ckpt), "checkpoint_sha256": sha256_file(ckpt),
         "completion": "learned+view" if method == "learned" and c.merge_view else method,
         "completion_model": "" if net is None else str(net.path),
         "region_model": str(region_model.path), "region_threshold": float(threshold),
@@ -657,8 +662,23 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
                      depth=depth, intrinsics=intrinsics)
 
 
+def _net_saw(checkpoint: Path, object_id: str) -> bool | None:
+    """Whether the training of ``checkpoint`` trained on or chose its checkpoint with
+    ``object_id`` (its split.json); None when the object or the split is unknown."""
+    from cograsp.training.stage import split_of
+
+    if not object_id:
+        return None
+    try:
+        _, doc = split_of(checkpoint)
+    except DataError:
+        return None
+    return object_id in doc.get("train_objects", []) + doc.get("val_objects", [])
+
+
 def infer_frame(frame: CameraFrame, **kwargs: Any) -> Inference:
-    """:func:`infer` on a :class:`CameraFrame` (its camera_from_base and source)."""
+    """:func:`infer` on a :class:`CameraFrame` (its camera_from_base, source and object id)."""
     kwargs.setdefault("camera_from_base", frame.camera_from_base)
     kwargs.setdefault("source", frame.source)
+    kwargs.setdefault("object_id", frame.object_id)
     return infer(frame.depth, frame.intrinsics, frame.mask, **kwargs)

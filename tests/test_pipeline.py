@@ -569,6 +569,9 @@ def test_infer_round_trips_on_a_rendered_scene(tiny_run, tmp_path):
     inf, inf_attrs = read_file(out / "inference.h5", "inference")
     doc = json.loads((out / "grasps.json").read_text())
     assert len(doc["grasps"]) == len(inf["robot/ranking"]) > 0, doc["robot_message"]
+    split = json.loads((tiny_run / "training" / "split.json").read_text())
+    assert doc["object_id"] == oid
+    assert doc["checkpoint_saw_object"] == (oid in split["train_objects"] + split["val_objects"])
     c_hat = [g["c_hat"] for g in doc["grasps"]]
     assert c_hat == sorted(c_hat, reverse=True) and all(0 <= c <= 1 for c in c_hat)
     # frames: the scene's world is the base; the table found is its z = 0, up is its +z
