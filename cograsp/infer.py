@@ -357,10 +357,6 @@ def camera_from_object_frame(partial_in_camera: np.ndarray, table: Table) -> np.
     return out
 
 
-def _transform(a_from_b: np.ndarray, points_in_b: np.ndarray) -> np.ndarray:
-    return np.asarray(points_in_b, np.float64) @ a_from_b[:3, :3].T + a_from_b[:3, 3]
-
-
 # ---------------------------------------------------------------------------------------------
 # The result
 # ---------------------------------------------------------------------------------------------
@@ -501,7 +497,7 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
     Raises DataError / ConfigError for bad input (one message per problem found first).
     """
     from cograsp.datagen.camera import backproject
-    from cograsp.datagen.completion import complete_partial, load_completion_net
+    from cograsp.datagen.completion import complete_partial, load_completion_net, transform
     from cograsp.datagen.gripper import gripper_points, load_gripper
     from cograsp.datagen.hand_grasps import hand_point_ids, synthesize_hand_grasps
     from cograsp.datagen.hand_model import HandModel
@@ -551,8 +547,8 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
         table = Table(up, low, 0, "lowest-point")
     camera_from_object = camera_from_object_frame(partial_cam, table)
     object_from_camera = np.linalg.inv(camera_from_object)
-    partial = _transform(object_from_camera, partial_cam)
-    scene = _transform(object_from_camera, scene_cam)
+    partial = transform(object_from_camera, partial_cam)
+    scene = transform(object_from_camera, scene_cam)
     keep = (scene[:, 2] > TABLE_DISTANCE_M) & (
         np.linalg.norm(scene[:, :2] - partial[:, :2].mean(0), axis=1) < SCENE_RADIUS_M)
     obstacles = scene[keep]
