@@ -4,8 +4,8 @@
 
 For every scene of the run (``RUN/scenes/*``; the main job renders two at 640 x 480), its first
 ``--views`` views and every object of the scene with at least ``--min-pixels`` visible pixels,
-it runs :func:`cograsp.infer.infer_frame` with the run's pruning net (``RUN/training/
-checkpoints/best.pt``) at the issue's setting (m = 200 robot candidates, 4 hands) and prints
+it runs :func:`cograsp.infer.infer_frame` with the shipped pretrained pruning net (or
+``--checkpoint``) at the issue's setting (m = 200 robot candidates, 4 hands) and prints
 seconds per step (table fit, completion, region, hands, robot grasps, scoring), the total, the
 candidates and ranked grasps found, the predicted hands accepted (0: ranked by quality), and how far the table-aligned frame's up axis is from the
 scene's (degrees). Medians over all frames come last, beside the 5 s target. Timings are wall
@@ -24,20 +24,22 @@ import numpy as np
 from cograsp.config import build_config
 from cograsp.infer import infer_frame, scene_frame
 from cograsp.store import read_file
+from cograsp.training.stage import shipped_checkpoint
 
 TARGET_S = 5.0
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--run", type=Path, required=True, help="a run with scenes and a trained net")
+    parser.add_argument("--run", type=Path, required=True, help="a run with rendered scenes")
+    parser.add_argument("--checkpoint", type=Path, default=None, help="pruning net (default: the shipped one)")
     parser.add_argument("--views", type=int, default=1, help="views per scene")
     parser.add_argument("--robot-grasps", type=int, default=200)
     parser.add_argument("--hands", type=int, default=4)
     parser.add_argument("--min-pixels", type=int, default=300, help="skip objects seen by fewer pixels")
     parser.add_argument("--json", type=Path, help="write every row here")
     args = parser.parse_args()
-    ckpt = args.run / "training" / "checkpoints" / "best.pt"
+    ckpt = args.checkpoint or shipped_checkpoint()
     scenes = sorted(p for p in (args.run / "scenes").iterdir() if (p / "scene.h5").is_file())
     if not scenes:
         raise SystemExit(f"{args.run}: no rendered scenes (run the pipeline with render.scenes > 0)")

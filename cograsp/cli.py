@@ -554,15 +554,29 @@ def _objects_in_run(run: Path, objects: str | None, kind: str, first: str) -> st
 def _default_checkpoint(run: Path) -> Path:
     """The run's own training: its cross-validation map ``<run>/training/folds/folds.json``
     when there is one, else ``<run>/training/checkpoints/best.pt``."""
-    folds = run / "training" / "folds" / "folds.json"
-    return folds if folds.is_file() else run / "training" / "checkpoints" / "best.pt"
+    from cograsp.training.stage import run_checkpoint
+
+    return run_checkpoint(run)
 
 
 def _run_checkpoint(run: Path, given: Path | None) -> Path:
-    """``--checkpoint``, else the run's own training (:func:`_default_checkpoint`)."""
-    ckpt = given if given is not None else _default_checkpoint(run)
+    """The pruning net a command on ``run`` uses: ``--checkpoint`` (a .pt, a folds.json or a
+    run folder, for its own training); else the run's cross-validation map
+    (``training/folds/folds.json``) when it has one; else the net its selections were made with
+    (its config's ``select.checkpoint``); else the shipped pretrained net."""
+    from cograsp.training.stage import resolve_checkpoint
+
+    if given is None:
+        folds = run / "training" / "folds" / "folds.json"
+        saved = RunFolder(run).load_config() if run.is_dir() else None
+        if folds.is_file():
+            given = folds
+        elif saved is not None and saved.select.checkpoint:
+            given = Path(saved.select.checkpoint)
+    ckpt = resolve_checkpoint(given)
     if not ckpt.is_file():
-        hint = "" if given is not None else f"; train first (`cograsp train --run {run}`) or pass --checkpoint"
+        hint = (f"; train first (`cograsp train --run {given}`) or name another with --checkpoint"
+                if given is not None and Path(given).is_dir() else "")
         raise CograspError(f"{ckpt}: checkpoint not found{hint}")
     return ckpt
 
@@ -685,8 +699,10 @@ def train(
 def select(
     run: RunOpt,
     checkpoint: Annotated[Path | None, typer.Option(
-        "--checkpoint", help="pruning-net checkpoint (.pt) or a cross-validation folds.json; default: "
-                             "<run>/training/folds/folds.json if there is one, else <run>/training/checkpoints/best.pt")] = None,
+        "--checkpoint", help="pruning net: a .pt, a cross-validation folds.json, or a run folder for its own "
+                             "training (folds.json if it has one, else best.pt); default: the run's "
+                             "folds.json when it has one, else the net of its last selection (its config's "
+                             "select.checkpoint), else the shipped pretrained net (docs/pretrained.md)")] = None,
     objects: ObjectsOpt = None, preset: PresetOpt = None, config: ConfigOpt = None, set_: SetOpt = None,
     force: ForceOpt = False, executor: ExecutorOpt = None, workers: WorkersOpt = None,
     fail_fast: FailFastOpt = False, seed: SeedOpt = None,
@@ -698,8 +714,12 @@ def select(
     top P robot grasps g_f (objects/<id>/selection.h5). Default objects: those of the run
     with robot grasps."""
     _use_catalog(catalog)
+    from cograsp.training.stage import shipped_checkpoint
+
     checkpoint = _run_checkpoint(run, checkpoint)
-    explicit = {"select": {"checkpoint": str(checkpoint.resolve()), "top": top, "aggregate": aggregate}}
+    shipped = checkpoint == shipped_checkpoint()
+    explicit = {"select": {"checkpoint": "" if shipped else str(checkpoint.resolve()), "top": top,
+                           "aggregate": aggregate}}
     objects = _objects_in_run(run, objects, "robot", "cograsp robot-grasps")
     _stage_command(["select"], run, objects, preset, config, set_, force, executor, workers,
                    fail_fast, seed, explicit)
@@ -726,7 +746,7 @@ def infer(
     view: Annotated[int, typer.Option("--view", help="with --scene: the view to use")] = 0,
     checkpoint: Annotated[Path | None, typer.Option(
         "--checkpoint", help="pruning net (.pt) or a run folder (its training/checkpoints/best.pt); "
-                             "default with --scene: the scene's run")] = None,
+                             "default: the shipped pretrained net (docs/pretrained.md)")] = None,
     robot_grasps: Annotated[int, typer.Option("--robot-grasps", help="robot candidates sampled (m)")] = 200,
     hands: Annotated[int, typer.Option("--hands", help="predicted human grasps the candidates are scored against")] = 4,
     top: Annotated[int, typer.Option("--top", help="ranked grasps printed and drawn")] = 5,
@@ -765,15 +785,10 @@ def infer(
         if camera_from_base is not None:
             frame = CameraFrame(frame.depth, frame.intrinsics, frame.mask,
                                 load_transform(camera_from_base), frame.source, frame.object_id)
-        if checkpoint is None:
-            checkpoint = (scene if scene.is_dir() else scene.parent).parent.parent
     else:
         missing = [n for n, f in zip(("--depth", "--intrinsics", "--mask"), files, strict=True) if f is None]
         if missing:
             raise CograspError(f"missing {', '.join(missing)} (or use --scene RUN/scenes/ID)")
-        if checkpoint is None:
-            raise CograspError("--checkpoint is needed: a pruning net (.pt) or a run folder "
-                               "(`cograsp pipeline` trains one)")
         try:
             key = None if instance is None else int(instance)
         except ValueError:
@@ -782,6 +797,10 @@ def infer(
                             object_mask(load_mask(mask), key),
                             None if camera_from_base is None else load_transform(camera_from_base),
                             source=f"{depth} (mask {mask}, instance {key if key is not None else 'non-zero'})")
+    if checkpoint is None:
+        from cograsp.training.stage import shipped_checkpoint
+
+        checkpoint = shipped_checkpoint()
     if checkpoint.is_dir():
         ckpt = _default_checkpoint(checkpoint)
         if ckpt.suffix == ".json":
@@ -836,11 +855,13 @@ def evaluate(
     ctx: typer.Context,
     run: Annotated[Path | None, typer.Option("--run", help="run folder")] = None,
     checkpoint: Annotated[Path | None, typer.Option(
-        "--checkpoint", help=".pt or folds.json; default: <run>/training/folds/folds.json if there is one, "
-                             "else <run>/training/checkpoints/best.pt")] = None,
+        "--checkpoint", help=".pt, folds.json or a run folder (its own training); default: the run's "
+                             "folds.json when it has one, else the net its selections were made with (its config's "
+                             "select.checkpoint; empty: the shipped pretrained net)")] = None,
     objects: Annotated[str | None, typer.Option(
-        "--objects", help="objects to report (default: the test objects of the training split, which "
-                          "no training or checkpoint choice saw)")] = None,
+        "--objects", help="objects to report (default: those the net never saw: the test objects of its "
+                          "training split or folds; with the shipped net, every object of the run it was "
+                          "not trained on). Objects the net saw are refused")] = None,
     hands: Annotated[int, typer.Option("--hands", help="fresh hand grasps per object (the paper uses 4)")] = 4,
     top: Annotated[int, typer.Option("--top", help="grasps each method selects per object (top-1 as in the paper, or top-k)")] = 1,
 ) -> None:
@@ -880,11 +901,14 @@ def evaluate_picks(
     the robot-centric baseline, a random selection and the candidates / oracle bounds; writes
     <run>/reports/table2.md and .json, which list the objects used."""
     from cograsp.labelers.check_stage import picks_report
+    from cograsp.training.stage import refuse_seen
 
     folder = RunFolder(run)
     chosen = _report_objects(folder, objects)
     if chosen is None:
         chosen = _checked_test_objects(run, folder)
+    else:
+        refuse_seen(_run_checkpoint(run, None), chosen)
     md, _, _ = picks_report(folder, objects=chosen)
     if not _state["quiet"]:
         out.print(md.read_text(), highlight=False)
@@ -892,22 +916,22 @@ def evaluate_picks(
 
 
 def _checked_test_objects(run: Path, folder: RunFolder) -> list[str] | None:
-    """The test objects of the run's own training (split.json or folds.json) that have pick
-    checks; None (every checked object, with a warning) when the run has no split."""
-    from cograsp.training.stage import test_objects
+    """The checked objects that the net of the run's selections never saw (its split's or
+    folds' test objects; with the shipped net, every object it was not trained on); None (every
+    checked object, with a warning) when that net has no split."""
+    from cograsp.training.stage import report_objects
 
-    ckpt = _default_checkpoint(run)
+    ckpt = _run_checkpoint(run, None)
     try:
-        tested = test_objects(ckpt)
+        tested = report_objects(ckpt, sorted(folder.units("picks")))
     except DataError as exc:
         console.print(f"[yellow]warning:[/] {escape(str(exc))}; Table 2 covers every checked object, "
                       "training objects included", highlight=False, soft_wrap=True)
         return None
-    checked = set(folder.units("picks"))
-    chosen = [o for o in tested if o in checked]
+    chosen = tested
     if not chosen:
-        raise CograspError(f"{run}: none of the test objects of {ckpt} has pick checks; run "
-                           f"`cograsp check --run {run} --objects {','.join(tested)}`")
+        raise CograspError(f"{run}: no checked object is a test object of {ckpt}; check one "
+                           f"(`cograsp check --run {run} --objects ...`) that the net never saw")
     if not _state["quiet"]:
         console.print(f"Table 2 on the {len(chosen)} checked test object(s) of {ckpt}", highlight=False)
     return chosen
@@ -962,13 +986,8 @@ def check(
         return
     objects = _objects_in_run(run, objects, "selection", "cograsp select")
     explicit: dict[str, dict[str, Any]] = {"check": {"trials": trials, "candidates": candidates}}
-    saved = RunFolder(run).load_config()
-    if saved is None or not saved.select.checkpoint:
-        # objects named with --objects may still need a selection: the run's own net makes it
-        # (the run's config keeps the checkpoint `select` used, so a selection stays fresh)
-        default = _default_checkpoint(run)
-        if default.is_file():
-            explicit["select"] = {"checkpoint": str(default.resolve())}
+    # objects named with --objects may still need a selection: the run's config keeps the
+    # checkpoint `select` used (empty: the shipped net), so a selection stays fresh
     _stage_command(CHECK_STAGES, run, objects, preset, config, set_, force,
                    executor, workers, fail_fast, seed, explicit)
 
@@ -1069,11 +1088,15 @@ def _pipeline_training(run: Path, objects: str | None, force: bool, steps: list[
                       progress=_train_progress(progress))
     if "select" not in steps:
         return
-    sel_cfg = build_config(base=cfg, explicit={"select": {"checkpoint": str(ckpt.resolve())}})
-    from cograsp.training.stage import test_objects
+    # the selections and tables use select.checkpoint (empty: the shipped pretrained net,
+    # which never saw the embedded default set); the run's own net shows training
+    from cograsp.training.stage import refuse_seen, resolve_checkpoint, test_objects
 
-    try:  # the tables report the test objects: only they are selected and checked here
+    sel_cfg = cfg
+    sel_ckpt = resolve_checkpoint(cfg.select.checkpoint)
+    try:  # the tables report the run's test objects: only they are selected and checked here
         tested = [o for o in test_objects(ckpt) if o in set(folder.units("robot"))]
+        refuse_seen(sel_ckpt, tested)
     except DataError as exc:
         console.print(f"[yellow]selection, tables and pick checks skipped:[/] {escape(str(exc))}")
         return
@@ -1083,9 +1106,10 @@ def _pipeline_training(run: Path, objects: str | None, force: bool, steps: list[
     _run_and_report(run, ["select"], ",".join(tested), sel_cfg, force)
     if "evaluate" in steps:
         table = folder.reports / "table1.md"
-        if force or not table.is_file() or table.stat().st_mtime < ckpt.stat().st_mtime:
+        made = max(ckpt.stat().st_mtime, sel_ckpt.stat().st_mtime if sel_ckpt.is_file() else 0.0)
+        if force or not table.is_file() or table.stat().st_mtime < made:
             try:
-                md, _, _ = evaluate_run(RunFolder(run), ckpt, sel_cfg)
+                md, _, _ = evaluate_run(RunFolder(run), sel_ckpt, sel_cfg, objects=tested)
             except DataError as exc:  # e.g. no test object has a robot grasp
                 console.print(f"[yellow]table 1 skipped:[/] {escape(str(exc))}")
             else:

@@ -473,7 +473,7 @@ class Inference:
 # ---------------------------------------------------------------------------------------------
 # The chain
 # ---------------------------------------------------------------------------------------------
-def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | Path,
+def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | Path | None = None,
           camera_from_base: np.ndarray | None = None, cfg: Config | None = None,
           n_hands: int = 4, seed: int = 0, source: str = "", object_id: str = "",
           progress: Callable[[str], None] | None = None) -> Inference:
@@ -483,7 +483,8 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
     intrinsics : :class:`~cograsp.datagen.camera.Intrinsics` or a mapping of fx, fy, cx, cy,
         width, height (pixels)
     mask : (H, W) bool, the object's pixels (:func:`object_mask` for an instance mask)
-    checkpoint : the pruning net (.pt, from ``cograsp train``)
+    checkpoint : the pruning net (.pt, from ``cograsp train``); default: the shipped pretrained
+        net (docs/pretrained.md)
     camera_from_base : (4, 4) the robot base in the camera frame (points_in_camera =
         camera_from_base @ points_in_base); gives the up axis and base-frame poses
     cfg : the pipeline config whose complete, region, robot, hands and select sections apply
@@ -516,7 +517,9 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
     check_inputs(depth, intrinsics, mask)
     if n_hands < 1:
         raise ConfigError(f"n_hands must be >= 1, got {n_hands}")
-    ckpt = Path(checkpoint)
+    from cograsp.training.stage import shipped_checkpoint
+
+    ckpt = Path(checkpoint) if checkpoint is not None else shipped_checkpoint()
     if not ckpt.is_file():
         raise DataError(f"{ckpt}: pruning-net checkpoint not found (make one with `cograsp train`)")
     base = None if camera_from_base is None else load_transform(np.asarray(camera_from_base))

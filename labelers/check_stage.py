@@ -188,8 +188,10 @@ def picks_report(run: RunFolder, out_dir: Path | None = None,
         raise DataError(f"{run.root}: none of {', '.join(ids)} has a grasp to check "
                         f"({'; '.join(f'{o}: {w}' for o, w in unchecked.items())})")
     try:
+        nets = sorted({str(read_file(run.path(o, "selection"), "selection")[1].get("checkpoint", "?"))
+                       for o in categories if run.path(o, "selection").is_file()})
         return table2(results, categories, Path(out_dir) if out_dir else run.reports,
-                      candidates=candidates, unchecked=unchecked, objects=ids)
+                      candidates=candidates, unchecked=unchecked, objects=ids, nets=nets)
     except ConfigError as exc:  # e.g. checks of one object under different trials
         raise DataError(f"{run.root}: {exc}; rerun `cograsp check --run {run.root} --force`") from None
 

@@ -1258,8 +1258,11 @@ def table2(
     candidates: Mapping[str, PickResults] | None = None,
     unchecked: Mapping[str, str] | None = None,
     objects: Sequence[str] | None = None,
+    nets: Sequence[str] = (),
 ) -> tuple[Path, Path, dict[str, Any]]:
     """Table 2 from pick checks: summaries, the random and bound rows, the notes, the files.
+
+    nets : the pruning nets CoGrasp's selections were made with, named in a note
 
     results : method ("cograsp", "robot-centric") -> object id -> PickResults; every method
         has the same objects, checked under the same trials
@@ -1286,7 +1289,8 @@ def table2(
     if problems:
         raise ConfigError("table2: " + "; ".join(problems))
     summary = {m: summarise_picks(r, categories) for m, r in results.items()}
-    methods, notes, no_passing = list(results), [], {}
+    methods, no_passing = list(results), {}
+    notes = [f"CoGrasp's selections: pruning net {', '.join(f'`{n}`' for n in nets)}."] if nets else []
     without = [o for o in sorted(categories) if o not in candidates]
     if without:
         notes.append("No random, candidates or oracle rows: no candidate checks (picks_candidates.h5) "

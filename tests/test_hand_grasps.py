@@ -710,3 +710,15 @@ def test_hand_stage_on_the_completed_cloud(tmp_path):
     assert all(not s.failed for s in summaries), [s.failed for s in summaries]
     _, box_attrs = read_file(RunFolder(run.root).path("builtin/box-0", "hands"), "hands")
     assert box_attrs["region_source"] == "anywhere" and box_attrs["region_points"] == 0
+    # the hands CoGrasp selects against come from the same cloud, never the mesh
+    from cograsp.datagen.hand_model import HandModel
+    from cograsp.records import ObjectRecord
+    from cograsp.training.stage import blind_hands
+
+    rec = ObjectRecord.load(run.path(oid, "object"))
+    for source, mode in (("complete", "cloud"), ("mesh", "mesh")):
+        c = build_config(base=cfg, sets=[f"hands.source={source}"])
+        made, steer = blind_hands(rec, c, lambda kind: read_file(run.path(oid, kind), kind), 2,
+                                  np.random.default_rng(0), "predicted", HandModel.default())
+        assert made.params["source"] == mode, made.params
+        assert steer in ("predicted", "none")

@@ -212,6 +212,10 @@ def test_pipeline_streams_to_rerun_with_the_default_layout(tiny_run, tmp_path):
     run = tmp_path / "streamed"
     shutil.copytree(tiny_run, run)
     RunFolder(run).path("builtin/mug-0", "labels").unlink()  # relabel one object
+    # and check a test object again (its selection, by the shipped net, does not read labels)
+    tested = RunFolder(run).units("picks")[0]
+    for kind in ("picks", "picks_baseline", "picks_candidates"):
+        RunFolder(run).path(tested, kind).unlink()
     rrd = tmp_path / "run.rrd"
     res = invoke("--quiet", "pipeline", "--out", str(run), "--rerun", f"save:{rrd}")
     assert res.exit_code == 0, res.output
@@ -308,15 +312,25 @@ def test_every_file_kind_resolves_in_a_fresh_process(tmp_path):
         file_kind("pickz")
 
 
-def test_select_defaults_to_the_runs_own_checkpoint(tiny_run, tmp_path):
+def test_select_defaults_to_the_shipped_net_and_takes_a_run_folder(tiny_run, tmp_path):
+    """Without --checkpoint, select uses the shipped pretrained net (the run's config keeps
+    "" for it); --checkpoint RUN uses that run's own training, and the config remembers it."""
+    from cograsp.training.stage import shipped_checkpoint
+
     run = tmp_path / "own"
     shutil.copytree(tiny_run, run)
     res = invoke("--quiet", "select", "--run", str(run), "--objects", "builtin/mug-0")
     assert res.exit_code == 0, res.output
     _, attrs = read_file(RunFolder(run).path("builtin/mug-0", "selection"), "selection")
-    assert attrs["checkpoint"] == str((run / "training" / "checkpoints" / "best.pt").resolve())
+    assert attrs["checkpoint"] == str(shipped_checkpoint())
+    assert RunFolder(run).load_config().select.checkpoint == ""
+    res = invoke("--quiet", "select", "--run", str(run), "--objects", "builtin/mug-0", "--checkpoint", str(run))
+    assert res.exit_code == 0, res.output
+    _, attrs = read_file(RunFolder(run).path("builtin/mug-0", "selection"), "selection")
+    own = str((run / "training" / "checkpoints" / "best.pt").resolve())
+    assert attrs["checkpoint"] == own and RunFolder(run).load_config().select.checkpoint == own
     shutil.rmtree(run / "training")
-    res = invoke("select", "--run", str(run))
+    res = invoke("select", "--run", str(run), "--checkpoint", str(run))
     assert res.exit_code == 1 and "checkpoint not found" in res.output and "cograsp train --run" in res.output
 
 
@@ -324,14 +338,9 @@ def test_check_and_select_without_results_name_the_step_before(tmp_path):
     """Without --objects and with nothing to work on, they say which command comes first
     instead of computing every stage for the config's default objects (and failing there)."""
     run = tmp_path / "empty"
-    for args, first in ((("check",), "cograsp select --run"), (("select",), "checkpoint not found")):
+    for args, first in ((("check",), "cograsp select --run"), (("select",), "cograsp robot-grasps --run")):
         res = invoke(*args, "--run", str(run))
         assert res.exit_code == 1 and first in res.output, res.output
-    run.mkdir()
-    (run / "training" / "checkpoints").mkdir(parents=True)
-    (run / "training" / "checkpoints" / "best.pt").write_bytes(b"")
-    res = invoke("select", "--run", str(run))
-    assert res.exit_code == 1 and "cograsp robot-grasps --run" in res.output, res.output
     assert not (run / "manifest.json").exists() and not (run / "objects").exists()
 
 
@@ -513,8 +522,24 @@ def test_check_writes_candidates_and_table2_reports_the_named_objects(tiny_run, 
     res = invoke("--quiet", "check", "--run", str(run))  # every object with a selection
     assert res.exit_code == 0, res.output
     assert RunFolder(run).units("picks") == RunFolder(run).units("selection") == RunFolder(run).units("object")
-    res = invoke("evaluate", "picks", "--run", str(run))  # by default still the test objects
-    assert res.exit_code == 0 and f"Objects ({len(test)}): {', '.join(test)}" in (run / "reports" / "table2.md").read_text()
+    # by default every checked object the selecting net never saw: the shipped net saw none of
+    # these; with the run's own net, only its split's test objects
+    res = invoke("evaluate", "picks", "--run", str(run))
+    every = RunFolder(run).units("picks")
+    text = (run / "reports" / "table2.md").read_text()
+    assert res.exit_code == 0 and f"Objects ({len(every)}): {', '.join(every)}" in text
+    assert "CoGrasp's selections: pruning net" in text and "pruning_net.pt" in text
+    own = tmp_path / "own-net"
+    shutil.copytree(run, own)
+    res = invoke("--quiet", "select", "--run", str(own), "--checkpoint", str(own))
+    assert res.exit_code == 0, res.output
+    res = invoke("--quiet", "check", "--run", str(own))
+    assert res.exit_code == 0, res.output
+    res = invoke("evaluate", "picks", "--run", str(own))
+    assert res.exit_code == 0 and f"Objects ({len(test)}): {', '.join(test)}" in (own / "reports" / "table2.md").read_text()
+    seen = json.loads((tiny_run / "training" / "split.json").read_text())["train_objects"][0]
+    res = invoke("evaluate", "picks", "--run", str(own), "--objects", seen)
+    assert res.exit_code == 1 and f"trained on or chose its checkpoint with {seen}" in res.output, res.output
     res = invoke("evaluate", "picks", "--run", str(run), "--objects", "builtin/mug-0,builtin/box-*")
     assert res.exit_code == 0, res.output
     text = (run / "reports" / "table2.md").read_text()

@@ -242,3 +242,79 @@ def test_quality_gate_keeps_the_best_share_and_selection_stays_inside_it():
     gated = select_grasps(net, obj, G, H, top=5, eligible=quality_gate(q, 0.5))
     assert set(gated.indices.tolist()) == {1, 2, 3} and len(all_.indices) == 5
     np.testing.assert_array_equal(gated.scores, all_.scores)  # every candidate still scored
+
+
+# -- which net, and which objects a table may report ----------------------------------------
+
+def _net_with_split(folder, split: dict, *, card: bool = False):
+    """An empty checkpoint file with its split: split.json beside it, or a card <name>.json."""
+    folder.mkdir(parents=True, exist_ok=True)
+    ckpt = folder / ("net.pt" if card else "best.pt")
+    ckpt.write_bytes(b"")
+    (ckpt.with_suffix(".json") if card else folder / "split.json").write_text(json.dumps(split))
+    return ckpt
+
+
+def test_report_objects_are_the_splits_test_objects_or_everything_a_pretrained_net_never_saw(tmp_path):
+    from cograsp.training.stage import refuse_seen, report_objects, seen_objects
+
+    split = {"train_objects": ["a", "b"], "val_objects": ["c"], "test_objects": ["d"]}
+    run_net = _net_with_split(tmp_path / "run", split)
+    shipped = _net_with_split(tmp_path / "shipped", {**split, "pretrained": True}, card=True)
+    available = ["a", "c", "d", "e"]
+    assert seen_objects(run_net) == seen_objects(shipped) == {"a", "b", "c"}
+    # a run's own net: its split's test objects only ("e" was never labelled when it trained)
+    assert report_objects(run_net, available) == ["d"]
+    # the shipped net was trained elsewhere: every object it never saw is a test object
+    assert report_objects(shipped, available) == ["d", "e"]
+    refuse_seen(shipped, ["d", "e"])
+    with pytest.raises(DataError, match="trained on or chose its checkpoint with a, c"):
+        refuse_seen(shipped, ["a", "c", "e"])
+    # a folds map checks per object (checkpoint_for), a net without a split knows nothing
+    assert seen_objects(tmp_path / "folds.json") == set()
+    bare = tmp_path / "bare" / "x.pt"
+    bare.parent.mkdir()
+    bare.write_bytes(b"")
+    assert seen_objects(bare) == set()
+
+
+def test_resolve_checkpoint_reads_empty_as_the_shipped_net_and_a_folder_as_its_training(tmp_path):
+    from cograsp.training.stage import resolve_checkpoint, shipped_checkpoint
+
+    assert resolve_checkpoint("") == resolve_checkpoint(None) == shipped_checkpoint()
+    run = tmp_path / "run"
+    (run / "training" / "checkpoints").mkdir(parents=True)
+    assert resolve_checkpoint(run) == run / "training" / "checkpoints" / "best.pt"
+    (run / "training" / "folds").mkdir()
+    (run / "training" / "folds" / "folds.json").write_text("{}")
+    assert resolve_checkpoint(str(run)) == run / "training" / "folds" / "folds.json"
+    assert resolve_checkpoint(tmp_path / "x.pt") == tmp_path / "x.pt"
+
+
+def test_the_shipped_net_loads_and_its_card_names_what_it_saw():
+    """The pretrained net: loads, ~0.4 MB, and its card lists its objects, none of them the
+    embedded default set (seed 0), so the main job's tables report objects it never saw."""
+    from cograsp.config import DEFAULT_BUILTIN
+    from cograsp.training.stage import report_objects, seen_objects, shipped_checkpoint
+    from cograsp.training.train import load_model
+
+    ckpt = shipped_checkpoint()
+    card = json.loads(ckpt.with_suffix(".json").read_text())
+    assert card["pretrained"] is True and card["command"].startswith("python -m cograsp.training.pretrain")
+    model = load_model(ckpt)
+    assert model.n_parameters() == card["parameters"] and ckpt.stat().st_size < 1_000_000
+    seen = seen_objects(ckpt)
+    assert seen and not seen & set(DEFAULT_BUILTIN)
+    assert not set(card["test_objects"]) & seen
+    assert report_objects(ckpt, list(DEFAULT_BUILTIN)) == list(DEFAULT_BUILTIN)
+    assert 0.5 < card["test"]["all"]["auroc"] <= 1.0
+
+
+def test_the_pretraining_recipe_never_takes_the_embedded_default_set():
+    from cograsp.training.pretrain import procedural_ids
+
+    ids = procedural_ids((1, 2))
+    assert "builtin/mug-1" in ids and "builtin/clamp-2" in ids and len(ids) == 2 * 14
+    assert not any(i.endswith("-0") for i in ids)
+    with pytest.raises(DataError, match="seed 0 is the embedded default set"):
+        procedural_ids((0, 1))

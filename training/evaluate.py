@@ -308,6 +308,9 @@ def write_table1(result: dict[str, Any], out_dir: Path) -> tuple[Path, Path]:
         "",
         f"Test objects: {', '.join(ids) if ids else 'n/a'}.",
         "",
+        *([f"Pruning net: `{s['checkpoint']}`"
+           + (" (the shipped pretrained net, docs/pretrained.md; it never saw these objects)."
+              if s.get("pretrained") else ".") , ""] if s.get("checkpoint") else []),
         "| method | S_a −(a_g·a_h) | S_a \\|a_g·a_h\\| | S_d (m) | S_n (m) | positive pairs | pairs |",
         "|---|---|---|---|---|---|---|",
     ]

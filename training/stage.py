@@ -159,15 +159,38 @@ def checkpoint_for(checkpoint: Path | str, object_id: str) -> Path:
 # -- selection stage ---------------------------------------------------------------------------
 
 
+def blind_hands(rec, cfg: Config, read, n: int, rng: np.random.Generator, choice: str, model):
+    """``n`` hands made as a deployed CoGrasp knows the object: steered to the region ``choice``
+    (``select.hands``: predicted or none) picks from region.h5, on the repaired mesh
+    (``hands.source = "mesh"``) or on the completed cloud alone (``"complete"``, completion.h5:
+    a perception-fed run, where the mesh stays ground truth for scoring only).
+
+    read : kind -> (arrays, attrs) of the object's files (``ctx.read``). Returns
+    (HandGrasps, region source)."""
+    from cograsp.datagen.grasps import hand_grasps_for, hands_region, predicted_region_points
+
+    predicted, predicted_attrs = read("region")
+    if cfg.hands.source == "complete":
+        completion, _ = read("completion")
+        cloud = {"points": completion["points"].astype(np.float64),
+                 "normals": completion["normals"].astype(np.float64)}
+        region, source = hands_region(
+            rec, None, choice, cloud=cloud["points"],
+            predicted_points=predicted_region_points(predicted["point_prob"], predicted_attrs["threshold"]))
+        return hand_grasps_for(rec, cfg.hands, n, rng, region_points=region, model=model, **cloud), source
+    region, source = hands_region(rec, predicted["predicted"].astype(bool), choice)
+    return hand_grasps_for(rec, cfg.hands, n, rng, region_mask=region, model=model), source
+
+
 def selection_hands(ctx: UnitContext) -> tuple[np.ndarray, str]:
     """(K, Ph, 3) hand points the net selects against, and where they came from.
 
     ``select.hands = "predicted"`` (default): hands synthesised from the object's predicted
-    region (region.h5), as a deployed CoGrasp knows it from the object alone; the run's
-    hands.h5 when they were made from that same prediction. ``"none"``: hands made with no
-    region (own seed stream). ``"run"``: the run's hands.h5, made from the annotation where
-    there is one (the oracle-region upper bound)."""
-    from cograsp.datagen.grasps import hand_grasps_for, hands_region
+    region (region.h5), as a deployed CoGrasp knows it from the object alone, on the mesh or,
+    with ``hands.source = "complete"``, on the completed cloud (:func:`blind_hands`); the
+    run's hands.h5 when they were made the same way. ``"none"``: hands made with no region
+    (own seed stream). ``"run"``: the run's hands.h5, made from the annotation where there is
+    one (the oracle-region upper bound)."""
     from cograsp.datagen.hand_grasps import hand_point_ids
     from cograsp.datagen.hand_model import HandModel
     from cograsp.records import ObjectRecord
@@ -178,16 +201,15 @@ def selection_hands(ctx: UnitContext) -> tuple[np.ndarray, str]:
     if choice == "run":
         return stored, f"run ({hands_attrs.get('region_source', 'annotation')} region)"
     rec = ObjectRecord.from_arrays(*ctx.read("object"))
-    predicted, _ = ctx.read("region")
-    region, source = hands_region(rec, predicted["predicted"].astype(bool), choice)
     # hands.h5 made with the same steering serves as is (its columns then match labels.h5)
-    if hands_attrs.get("region_source") in {"predicted": ("predicted",), "none": ("none", "anywhere")}[source]:
-        return stored, f"run ({source} region)"
+    same = {"predicted": ("predicted",), "none": ("none", "anywhere")}[choice]
+    if hands_attrs.get("region_source") in same and hands_attrs.get("source", "mesh") == ctx.cfg.hands.source:
+        return stored, f"run ({hands_attrs['region_source']} region)"
     model = HandModel.default()
-    made = hand_grasps_for(rec, ctx.cfg.hands, ctx.cfg.hands.num, ctx.rng(f"{choice}-hands"),
-                           region_mask=region, model=model)
+    made, source = blind_hands(rec, ctx.cfg, ctx.read, ctx.cfg.hands.num, ctx.rng(f"{choice}-hands"), choice, model)
     if made.n_accepted == 0:
-        raise DataError(f"{ctx.unit}: no hand grasp from the {source} region was accepted; "
+        raise DataError(f"{ctx.unit}: no hand grasp from the {source} region was accepted"
+                        f"{' on the completed cloud' if ctx.cfg.hands.source == 'complete' else ''}; "
                         "set select.hands = \"run\" to select against the run's hands")
     return made.vertices[:, hand_point_ids(model, ctx.cfg.hands.n_points)], source
 
@@ -215,10 +237,10 @@ def select_stage(ctx: UnitContext) -> Product:
     from cograsp.training.train import load_model
 
     s = ctx.cfg.select
-    ckpt = checkpoint_for(s.checkpoint, ctx.unit) if s.checkpoint else None
-    if ckpt is None or not ckpt.is_file():
-        raise DataError(f"select: checkpoint {s.checkpoint or '(none)'} not found; train first "
-                        "(`cograsp train`) or pass --checkpoint")
+    ckpt = checkpoint_for(resolve_checkpoint(s.checkpoint), ctx.unit)
+    if not ckpt.is_file():
+        raise DataError(f"select: checkpoint {ckpt} not found; train first (`cograsp train`) or "
+                        "pass --checkpoint")
     robot, points, g, h, hands_source = _stage_inputs(ctx)
     m, n = len(g), len(h)
     if m == 0 or n == 0:
@@ -244,6 +266,7 @@ def select_stage(ctx: UnitContext) -> Product:
 register(Stage(name="select", kind="selection", sections=("select", "hands"),
                reads=("object", "robot", "hands", "completion", "region"),
                compute="cograsp.training.stage:select_stage",
+               fingerprint="cograsp.training.stage:select_fingerprint",
                help="the pruning net's choice of robot grasps g_f per object"))
 
 
@@ -255,16 +278,17 @@ def evaluate_run(run: RunFolder, checkpoint: Path, cfg: Config, *, objects: list
     training or checkpoint choice saw): for each, ``n_hands`` fresh hand grasps (a
     seed stream of their own, never the training hands); CoGrasp, robot-centric, random and
     oracle selections scored by S_a, S_d, S_n. Writes ``reports/table1.md`` and ``.json``."""
-    from cograsp.datagen.grasps import hand_grasps_for, hands_region
+    from cograsp.datagen.grasps import hand_grasps_for
     from cograsp.datagen.hand_grasps import hand_point_ids
     from cograsp.datagen.hand_model import HandModel
     from cograsp.records import ObjectRecord
     from cograsp.training.evaluate import eval_object_from_run, evaluate_table1, write_table1
     from cograsp.training.train import load_model
 
-    if objects is None:
-        objects = test_objects(checkpoint)
     have = set(run.units("robot")) & set(run.units("completion"))
+    if objects is None:
+        objects = report_objects(checkpoint, sorted(have))
+    refuse_seen(checkpoint, objects)
     objects = [o for o in objects if o in have]
     if not objects:
         raise DataError(f"{run.root}: none of the held-out objects has robot grasps and a completed cloud")
@@ -296,8 +320,9 @@ def evaluate_run(run: RunFolder, checkpoint: Path, cfg: Config, *, objects: list
         if cfg.select.hands == "run":
             select_points = e.select_hand_points
         else:
-            steer, _ = hands_region(rec, _predicted_region(run, oid, rec, cfg), cfg.select.hands)
-            made = synth(cfg.hands.num, f"evaluate/selection-hands-{cfg.select.hands}", steer)
+            made, _ = blind_hands(rec, cfg, _region_reader(run, oid, rec, cfg), cfg.hands.num,
+                                  rng_for(cfg.run.seed, oid, f"evaluate/selection-hands-{cfg.select.hands}"),
+                                  cfg.select.hands, hand_model)
             if made.n_accepted == 0:
                 continue
             select_points = made.vertices[:, point_ids].astype(np.float32)
@@ -313,30 +338,111 @@ def evaluate_run(run: RunFolder, checkpoint: Path, cfg: Config, *, objects: list
     result = evaluate_table1(records, nets, top=top, rng=rng_for(cfg.run.seed, "evaluate", "evaluate/random"),
                              aggregate=cfg.select.aggregate, quality_share=cfg.select.quality_share)
     result["settings"]["select_hands"] = cfg.select.hands
+    result["settings"]["checkpoint"] = str(checkpoint)
+    result["settings"]["pretrained"] = bool(checkpoint == shipped_checkpoint())
     md, js = write_table1(result, run.reports)
     return md, js, result
 
 
-def _predicted_region(run: RunFolder, oid: str, rec, cfg: Config) -> np.ndarray:
-    """(F,) bool predicted region of ``oid``: the run's region.h5, else predicted now from
-    its completed cloud (runs made before the predictor)."""
+def _region_reader(run: RunFolder, oid: str, rec, cfg: Config):
+    """``read(kind)`` of ``oid``'s files for :func:`blind_hands`: its region.h5, or for runs
+    made before the predictor, a prediction made now from its completed cloud."""
     from cograsp.store import read_file
     from cograsp.training.affordance import load_region_model, predict_region
 
-    path = run.path(oid, "region")
-    if path.is_file():
-        return read_file(path, "region")[0]["predicted"].astype(bool)
-    cloud, _ = read_file(run.path(oid, "completion"), "completion")
-    pred = predict_region(load_region_model(cfg.region.model), cloud["points"], cloud["normals"],
-                          rec.vertices, rec.faces, threshold=cfg.region.threshold,
-                          rng=rng_for(cfg.run.seed, oid, "human-region"))
-    return pred["mask"]
+    def read(kind: str):
+        path = run.path(oid, kind)
+        if kind != "region" or path.is_file():
+            return read_file(path, kind)
+        cloud, _ = read_file(run.path(oid, "completion"), "completion")
+        pred = predict_region(load_region_model(cfg.region.model), cloud["points"], cloud["normals"],
+                              rec.vertices, rec.faces, threshold=cfg.region.threshold,
+                              rng=rng_for(cfg.run.seed, oid, "human-region"))
+        return {"predicted": pred["mask"], "point_prob": pred["point_prob"]}, {"threshold": pred["threshold"]}
+
+    return read
+
+
+PRETRAINED = "pruning_net.pt"  # the shipped net in cograsp/training/data; its card: pruning_net.json
+
+
+def shipped_checkpoint() -> Path:
+    """The pretrained pruning net shipped in the package (docs/pretrained.md): what ``select``,
+    ``evaluate``, ``check`` and ``infer`` use when no checkpoint is named."""
+    from importlib import resources
+
+    return Path(str(resources.files("cograsp.training").joinpath("data", PRETRAINED)))
+
+
+def run_checkpoint(run_root: Path) -> Path:
+    """A run's own training: its cross-validation map ``<run>/training/folds/folds.json`` when
+    there is one, else ``<run>/training/checkpoints/best.pt``."""
+    folds = Path(run_root) / "training" / "folds" / FOLDS_FILE
+    return folds if folds.is_file() else Path(run_root) / "training" / "checkpoints" / "best.pt"
+
+
+def resolve_checkpoint(value: str | Path | None) -> Path:
+    """``select.checkpoint`` as a file: empty for the shipped net, a run folder for that run's
+    own training (:func:`run_checkpoint`), else the ``.pt`` or ``folds.json`` itself."""
+    if value is None or str(value) == "":
+        return shipped_checkpoint()
+    path = Path(value)
+    return run_checkpoint(path) if path.is_dir() else path
+
+
+def select_fingerprint(cfg: Config) -> str:
+    """The select stage's model fingerprint: the sha256 of the checkpoint file it loads, so a
+    retrained or updated net at the same path makes the selections stale."""
+    from cograsp.stages import model_fingerprint
+
+    return model_fingerprint(str(resolve_checkpoint(cfg.select.checkpoint)), PRETRAINED)
+
+
+def seen_objects(checkpoint: Path) -> set[str]:
+    """The objects the training of ``checkpoint`` trained on or chose it with (its split.json,
+    or the card of the shipped net); empty for a ``folds.json``, whose nets
+    :func:`checkpoint_for` picks per object, and for a net with no split."""
+    if Path(checkpoint).suffix == ".json":
+        return set()
+    try:
+        _, doc = split_of(checkpoint)
+    except DataError:
+        return set()
+    return set(doc.get("train_objects", [])) | set(doc.get("val_objects", []))
+
+
+def report_objects(checkpoint: Path, available: list[str]) -> list[str]:
+    """The objects a table reports by default among ``available``: the test objects of the
+    run's split or folds; with a net whose card says ``pretrained`` (the shipped one, trained
+    on other objects), every available object it never saw."""
+    if Path(checkpoint).suffix != ".json":
+        _, doc = split_of(checkpoint)
+        if doc.get("pretrained"):
+            seen = seen_objects(checkpoint)
+            return [o for o in available if o not in seen]
+    have = set(available)
+    return [o for o in test_objects(checkpoint) if o in have]
+
+
+def refuse_seen(checkpoint: Path, objects: list[str]) -> None:
+    """DataError naming the objects of ``objects`` that the training of ``checkpoint`` saw: a
+    table on them would flatter the net."""
+    seen = sorted(set(objects) & seen_objects(checkpoint))
+    if seen:
+        raise DataError(f"{checkpoint} trained on or chose its checkpoint with {', '.join(seen)}: "
+                        "a table on them would flatter it; report other objects or use a net that "
+                        "never saw them (`cograsp train --folds K` tests every object once)")
 
 
 def split_of(checkpoint: Path) -> tuple[Path, dict]:
     """The ``split.json`` of the training that wrote ``checkpoint`` (beside it or one folder
-    up) and its content."""
+    up), or the card ``<name>.json`` of a shipped net, and its content."""
     ckpt = Path(checkpoint)
+    card = ckpt.with_suffix(".json")
+    if ckpt.suffix == ".pt" and card.is_file():
+        doc = json.loads(card.read_text())
+        if "train_objects" in doc:
+            return card, doc
     split = next((d / SPLIT_FILE for d in (ckpt.parent, ckpt.parent.parent)
                   if (d / SPLIT_FILE).is_file()), ckpt.parent / SPLIT_FILE)
     if not split.is_file():
