@@ -173,7 +173,8 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class SelectConfig:
-    checkpoint: str = opt("", "pruning-net checkpoint (default in the pipeline: <run>/checkpoints/best.pt)")
+    checkpoint: str = opt("", "pruning net: empty for the shipped pretrained net (docs/pretrained.md), a .pt, a "
+                              "folds.json, or a run folder for its own training")
     top: int = opt(5, "robot grasps kept per object (g_f)", low=1)
     aggregate: str = opt("mean", "aggregate of a candidate's scores over the hands: mean or worst case (min)",
                          choices=("mean", "min"))
