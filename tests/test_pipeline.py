@@ -494,6 +494,10 @@ def test_cross_validation_selects_each_object_with_the_net_that_never_saw_it(tin
     table = json.loads((run / "reports" / "table1.json").read_text())
     assert sorted(table["settings"]["object_ids"]) == sorted(
         o for o in folds["test_objects"] if read_file(RunFolder(run).path(o, "robot"), "robot")[0]["poses"].size)
+    # an object left out is listed with its reason, not hidden
+    assert set(table["settings"]["object_ids"]) | set(table["settings"]["not_evaluated"]) == set(folds["test_objects"])
+    for oid, why in table["settings"]["not_evaluated"].items():
+        assert f"{oid} ({why})" in (run / "reports" / "table1.md").read_text()
 
 
 def test_check_writes_candidates_and_table2_reports_the_named_objects(tiny_run, tmp_path):

@@ -308,6 +308,8 @@ def write_table1(result: dict[str, Any], out_dir: Path) -> tuple[Path, Path]:
         "",
         f"Test objects: {', '.join(ids) if ids else 'n/a'}.",
         "",
+        *([f"Not evaluated: {'; '.join(f'{o} ({why})' for o, why in s['not_evaluated'].items())}.", ""]
+          if s.get("not_evaluated") else []),
         *([f"Pruning net: `{s['checkpoint']}`"
            + (" (the shipped pretrained net, docs/pretrained.md; it never saw these objects)."
               if s.get("pretrained") else ".") , ""] if s.get("checkpoint") else []),

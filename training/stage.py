@@ -289,6 +289,7 @@ def evaluate_run(run: RunFolder, checkpoint: Path, cfg: Config, *, objects: list
     if objects is None:
         objects = report_objects(checkpoint, sorted(have))
     refuse_seen(checkpoint, objects)
+    requested = list(objects)
     objects = [o for o in objects if o in have]
     if not objects:
         raise DataError(f"{run.root}: none of the held-out objects has robot grasps and a completed cloud")
@@ -296,9 +297,13 @@ def evaluate_run(run: RunFolder, checkpoint: Path, cfg: Config, *, objects: list
     hand_model = HandModel.default()
     point_ids = hand_point_ids(hand_model, cfg.hands.n_points)
     records, nets = [], {}
+    skipped: dict[str, str] = {}  # listed in the table, not hidden
+    missing = [o for o in requested if o not in have]
+    skipped.update({o: "no robot grasps or completed cloud in the run" for o in missing})
     for oid in objects:
         rec = ObjectRecord.load(run.path(oid, "object"))
         if _robot_count(run, oid) == 0:  # "no grasp fits": nothing to select from
+            skipped[oid] = "no robot grasp"
             continue
         region = rec.region_mask if rec.region_mask.any() else None
 
@@ -309,6 +314,7 @@ def evaluate_run(run: RunFolder, checkpoint: Path, cfg: Config, *, objects: list
         # the people of the evaluation hold where the annotation says (ground truth, scoring only)
         fresh = synth(n_hands, "evaluate/fresh-hands", region)
         if fresh.n_accepted == 0:
+            skipped[oid] = "no evaluation hand accepted"
             continue
         e = eval_object_from_run(
             run.root, oid, fresh.vertices[:, point_ids], fresh.approach,
@@ -324,6 +330,7 @@ def evaluate_run(run: RunFolder, checkpoint: Path, cfg: Config, *, objects: list
                                   rng_for(cfg.run.seed, oid, f"evaluate/selection-hands-{cfg.select.hands}"),
                                   cfg.select.hands, hand_model)
             if made.n_accepted == 0:
+                skipped[oid] = f"no {cfg.select.hands}-region hand accepted for the selection"
                 continue
             select_points = made.vertices[:, point_ids].astype(np.float32)
         records.append(dataclasses.replace(
@@ -340,6 +347,7 @@ def evaluate_run(run: RunFolder, checkpoint: Path, cfg: Config, *, objects: list
     result["settings"]["select_hands"] = cfg.select.hands
     result["settings"]["checkpoint"] = str(checkpoint)
     result["settings"]["pretrained"] = bool(checkpoint == shipped_checkpoint())
+    result["settings"]["not_evaluated"] = skipped
     md, js = write_table1(result, run.reports)
     return md, js, result
 
