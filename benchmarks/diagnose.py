@@ -45,12 +45,11 @@ def diagnose(run: Path, objects: list[str] | None = None) -> dict:
     from cograsp.records import ObjectRecord
     from cograsp.run import RunFolder
     from cograsp.store import read_file
-    from cograsp.training.stage import test_objects
+    from cograsp.training.stage import report_objects, run_net
 
     folder = RunFolder(run)
-    if objects is None:
-        folds = run / "training" / "folds" / "folds.json"
-        objects = test_objects(folds if folds.is_file() else run / "training" / "checkpoints" / "best.pt")
+    if objects is None:  # those the net of the run's selections never saw, as the tables
+        objects = report_objects(run_net(run), sorted(folder.units("picks_candidates")))
     rows, acc = [], {k: [] for k in ("label_free", "label_both", "net_free", "net_both", "quality_stable", "free", "both")}
     for oid in objects:
         if not folder.path(oid, "picks_candidates").is_file():
@@ -98,7 +97,7 @@ def _fmt(x: float) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", type=Path, required=True)
-    ap.add_argument("--objects", default=None, help="comma-separated ids (default: the test objects)")
+    ap.add_argument("--objects", default=None, help="comma-separated ids (default: the objects the tables report)")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args(argv)
     d = diagnose(a.run, a.objects.split(",") if a.objects else None)

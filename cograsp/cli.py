@@ -564,16 +564,9 @@ def _run_checkpoint(run: Path, given: Path | None) -> Path:
     run folder, for its own training); else the run's cross-validation map
     (``training/folds/folds.json``) when it has one; else the net its selections were made with
     (its config's ``select.checkpoint``); else the shipped pretrained net."""
-    from cograsp.training.stage import resolve_checkpoint
+    from cograsp.training.stage import run_net
 
-    if given is None:
-        folds = run / "training" / "folds" / "folds.json"
-        saved = RunFolder(run).load_config() if run.is_dir() else None
-        if folds.is_file():
-            given = folds
-        elif saved is not None and saved.select.checkpoint:
-            given = Path(saved.select.checkpoint)
-    ckpt = resolve_checkpoint(given)
+    ckpt = run_net(run, given)
     if not ckpt.is_file():
         hint = (f"; train first (`cograsp train --run {given}`) or name another with --checkpoint"
                 if given is not None and Path(given).is_dir() else "")

@@ -398,6 +398,21 @@ def resolve_checkpoint(value: str | Path | None) -> Path:
     return run_checkpoint(path) if path.is_dir() else path
 
 
+def run_net(run_root: Path, given: str | Path | None = None) -> Path:
+    """The pruning net a command on a run uses: ``given`` (a .pt, a folds.json or a run folder);
+    else the run's cross-validation map when it has one; else the net its selections were made
+    with (its config's ``select.checkpoint``); else the shipped pretrained net."""
+    run_root = Path(run_root)
+    if given is None:
+        folds = run_root / "training" / "folds" / FOLDS_FILE
+        saved = RunFolder(run_root).load_config() if run_root.is_dir() else None
+        if folds.is_file():
+            given = folds
+        elif saved is not None and saved.select.checkpoint:
+            given = saved.select.checkpoint
+    return resolve_checkpoint(given)
+
+
 def select_fingerprint(cfg: Config) -> str:
     """The select stage's model fingerprint: the sha256 of the checkpoint file it loads, so a
     retrained or updated net at the same path makes the selections stale."""
