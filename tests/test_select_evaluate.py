@@ -318,3 +318,26 @@ def test_the_pretraining_recipe_never_takes_the_embedded_default_set():
     assert not any(i.endswith("-0") for i in ids)
     with pytest.raises(DataError, match="seed 0 is the embedded default set"):
         procedural_ids((0, 1))
+
+
+def test_an_object_with_no_robot_grasp_gets_an_empty_selection_under_folds(tmp_path):
+    """"No grasp fits" objects have no pairs, so no fold holds them out; their selection is
+    empty rather than an error (it failed the YCB cross-validation's select for two cans)."""
+    from types import SimpleNamespace
+
+    from cograsp.config import build_config
+    from cograsp.training.stage import select_stage
+
+    folds = tmp_path / "folds.json"
+    folds.write_text(json.dumps({"folds": 2, "entries": [], "test_objects": {"a": 0}}))
+    cfg = build_config(preset="tiny", explicit={"select": {"checkpoint": str(folds)}})
+    files = {"robot": ({"poses": np.zeros((0, 4, 4)), "openings": np.zeros(0), "quality": np.zeros(0)},
+                       {"gripper_id": "robotiq_2f85"}),
+             "completion": ({"points": np.zeros((512, 3)), "normals": np.zeros((512, 3))}, {})}
+    ctx = SimpleNamespace(unit="ycb/002_master_chef_can", cfg=cfg, read=lambda kind: files[kind])
+    product = select_stage(ctx)
+    assert product.arrays["indices"].shape == (0,) and product.arrays["poses"].shape == (0, 4, 4)
+    assert product.attrs["checkpoint"] == str(folds)
+    with pytest.raises(DataError, match="a test object of no fold"):  # with grasps it must be held out
+        files["robot"][0]["poses"] = np.zeros((1, 4, 4))
+        select_stage(ctx)

@@ -237,7 +237,11 @@ def select_stage(ctx: UnitContext) -> Product:
     from cograsp.training.train import load_model
 
     s = ctx.cfg.select
-    ckpt = checkpoint_for(resolve_checkpoint(s.checkpoint), ctx.unit)
+    named = resolve_checkpoint(s.checkpoint)
+    # an object with no robot grasp ("no grasp fits") has no pairs, so it is in no fold's
+    # test objects: nothing to score, its empty selection needs no net
+    has_grasps = len(ctx.read("robot")[0]["poses"]) > 0
+    ckpt = checkpoint_for(named, ctx.unit) if has_grasps else named
     if not ckpt.is_file():
         raise DataError(f"select: checkpoint {ckpt} not found; train first (`cograsp train`) or "
                         "pass --checkpoint")
