@@ -663,16 +663,17 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
 
 def _net_saw(checkpoint: Path, object_id: str) -> bool | None:
     """Whether the training of ``checkpoint`` trained on or chose its checkpoint with
-    ``object_id`` (its split.json); None when the object or the split is unknown."""
-    from cograsp.training.stage import split_of
+    ``object_id`` (its split.json or card: :func:`~cograsp.training.stage.seen_objects`);
+    None when the object or the split is unknown."""
+    from cograsp.training.stage import seen_objects, split_of
 
     if not object_id:
         return None
     try:
-        _, doc = split_of(checkpoint)
+        split_of(checkpoint)
     except DataError:
         return None
-    return object_id in doc.get("train_objects", []) + doc.get("val_objects", [])
+    return object_id in seen_objects(checkpoint)
 
 
 def infer_frame(frame: CameraFrame, **kwargs: Any) -> Inference:
