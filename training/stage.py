@@ -214,11 +214,10 @@ def selection_hands(ctx: UnitContext) -> tuple[np.ndarray, str]:
     return made.vertices[:, hand_point_ids(model, ctx.cfg.hands.n_points)], source
 
 
-def _stage_inputs(ctx: UnitContext):
+def _stage_inputs(ctx: UnitContext, robot: dict, robot_attrs: dict):
     from cograsp.datagen.gripper import gripper_points, load_gripper
     from cograsp.labelers.reader import object_point_ids
 
-    robot, robot_attrs = ctx.read("robot")
     cloud, _ = ctx.read("completion")
     points = cloud["points"][object_point_ids(ctx.unit, len(cloud["points"]), ctx.cfg.complete.n_points)]
     g = (gripper_points(load_gripper(str(robot_attrs["gripper_id"])), robot["poses"],
@@ -240,12 +239,13 @@ def select_stage(ctx: UnitContext) -> Product:
     named = resolve_checkpoint(s.checkpoint)
     # an object with no robot grasp ("no grasp fits") has no pairs, so it is in no fold's
     # test objects: nothing to score, its empty selection needs no net
-    has_grasps = len(ctx.read("robot")[0]["poses"]) > 0
+    robot, robot_attrs = ctx.read("robot")
+    has_grasps = len(robot["poses"]) > 0
     ckpt = checkpoint_for(named, ctx.unit) if has_grasps else named
     if not ckpt.is_file():
         raise DataError(f"select: checkpoint {ckpt} not found; train first (`cograsp train`) or "
                         "pass --checkpoint")
-    robot, points, g, h, hands_source = _stage_inputs(ctx)
+    robot, points, g, h, hands_source = _stage_inputs(ctx, robot, robot_attrs)
     m, n = len(g), len(h)
     if m == 0 or n == 0:
         indices = np.zeros(0, np.int64)
