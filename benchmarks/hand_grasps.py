@@ -2,6 +2,7 @@
 
     python benchmarks/hand_grasps.py [--num 20] [--steps 80] [--batch 64] [--no-off]
                                      [--ycb all | --ycb 025_mug,032_knife] [--no-builtin]
+    python benchmarks/hand_grasps.py --sweep 10000 --ycb all --no-builtin
 
 For each object (builtin/mug-0, builtin/screwdriver-0 and the YCB 025_mug, 032_knife,
 037_scissors, 043_phillips_screwdriver from ../shared/ycb, imported into a temporary
@@ -33,6 +34,12 @@ unless ``--no-off``, off) and prints:
   deviation (rad), ``palm std`` the RMS distance of the palm centres from their mean (mm),
   ``len std`` the standard deviation of the hand length (wrist joint to middle fingertip of
   the rest hand with the hand's betas, mm).
+
+``--sweep N`` is the acceptance rule's stress test instead: about N hands in all over the
+objects (``--ycb all --no-builtin`` for the mirror), prior on, as many rounds as it takes, and
+per object the deepest hand vertex inside the object (the synthesiser's exact measure), the
+deepest object point inside the hand by the synthesiser's own samples and by an independent,
+denser draw (1 mm spacing, seed 1), and how many hands exceed the 5 mm bounds by each.
 
 ``--save DIR`` writes each run's kept hands (vertices, pose, betas, penetration) to
 ``DIR/<object>_<prior>.npz``; ``--metrics DIR`` prints the two-way and diversity columns for
@@ -163,6 +170,57 @@ def sdf_alone(rec: ObjectRecord, n_points: int, chunk: int) -> float:
         torch.set_num_threads(threads)
 
 
+SWEEP_SPACING_M = 0.001  # the sweep's independent object-in-hand samples: one per mm^2
+SWEEP_MAX_SAMPLES = 160_000
+SWEEP_CHUNK = 64  # hands measured together
+
+
+def sweep(model, recs: list[ObjectRecord], total: int, steps: int, batch: int) -> None:
+    """The two-way depth of about ``total`` accepted hands over ``recs`` (module doc)."""
+    from scipy.spatial import cKDTree
+
+    per = max(1, -(-total // len(recs)))
+    bound = 5.0
+    print(f"{'object':30s} {'hands':>5s} {'tried':>6s} {'h-in-o':>6s} {'o-in-h':>6s} "
+          f"{'o-in-h 1mm':>10s} {'>5 h-in-o':>9s} {'>5 o-in-h':>9s} {'>5 1mm':>7s} {'s':>6s}",
+          flush=True)
+    faces = model.closed_faces.numpy()
+    radii = hand_interior_radii(model)
+    n_all = over = over_dense = over_h = 0
+    worst = [0.0, 0.0, 0.0]
+    for rec in recs:
+        t0 = time.perf_counter()
+        hg = synthesize_hand_grasps(
+            model, rec.volume_vertices, rec.volume_faces, per,
+            rng_for(0, rec.object_id, "hand-sweep"), render_vertices=rec.vertices,
+            render_faces=rec.faces, region_mask=rec.region_mask, prior=True, steps=steps,
+            batch=batch, rounds=max(4, 8 * per // batch + 8))
+        samples = object_samples(rec.volume_vertices, rec.volume_faces, np.random.default_rng(1),
+                                 spacing=SWEEP_SPACING_M, max_samples=SWEEP_MAX_SAMPLES)
+        tree = cKDTree(samples)
+        dense = np.zeros(hg.n_accepted)
+        closed = model.closed_vertices(np.asarray(hg.vertices, np.float64))
+        for i in range(0, hg.n_accepted, SWEEP_CHUNK):
+            dense[i:i + SWEEP_CHUNK] = object_in_hand(
+                closed[i:i + SWEEP_CHUNK], faces, samples, tree, radii)[0] * 1e3
+        h_in_o = np.asarray(hg.penetration_mm, np.float64)
+        o_in_h = np.asarray(hg.object_in_hand_mm, np.float64)
+        n = hg.n_accepted
+        counts = (int((h_in_o > bound).sum()), int((o_in_h > bound).sum()), int((dense > bound).sum()))
+        n_all += n
+        over_h, over, over_dense = over_h + counts[0], over + counts[1], over_dense + counts[2]
+        peaks = [float(a.max()) if n else 0.0 for a in (h_in_o, o_in_h, dense)]
+        worst = [max(w, p) for w, p in zip(worst, peaks, strict=True)]
+        print(f"{rec.object_id:30s} {n:5d} {hg.stats['n_tried']:6d} {peaks[0]:6.2f} {peaks[1]:6.2f} "
+              f"{peaks[2]:10.2f} {counts[0]:9d} {counts[1]:9d} {counts[2]:7d} "
+              f"{time.perf_counter() - t0:6.0f}", flush=True)
+    print(f"{'all':30s} {n_all:5d} {'':6s} {worst[0]:6.2f} {worst[1]:6.2f} {worst[2]:10.2f} "
+          f"{over_h:9d} {over:9d} {over_dense:7d}")
+    print(f"accepted hands with a depth > {bound:.0f} mm: {over_h} hand in object, {over} object in "
+          f"hand (synthesiser's samples), {over_dense} object in hand (independent 1 mm samples), "
+          f"of {n_all}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--num", type=int, default=20, help="hands to keep per object")
@@ -175,10 +233,17 @@ def main() -> None:
     parser.add_argument("--ycb", default=",".join(YCB_IDS),
                         help="YCB mirror objects: comma-separated ids, or all")
     parser.add_argument("--no-builtin", action="store_true", help="skip the built-in objects")
+    parser.add_argument("--sweep", type=int, default=0,
+                        help="instead: the two-way depth of about this many hands over the objects")
     args = parser.parse_args()
     ycb_ids = "all" if args.ycb == "all" else tuple(i for i in args.ycb.split(",") if i)
     model = HandModel.default()
     bones = hand_bones(model)
+    if args.sweep:
+        with tempfile.TemporaryDirectory() as tmp:
+            sweep(model, objects(Path(tmp), ycb_ids, not args.no_builtin), args.sweep,
+                  args.steps, args.batch)
+        return
     if args.metrics:
         print(f"{'object':28s} {'prior':5s} {'h-in-o':>6s} {'o-in-h':>6s} {'q std':>5s} "
               f"{'palm std':>8s} {'len std':>7s}")

@@ -840,14 +840,16 @@ def _hand_interior_radii(model) -> np.ndarray:
     return radii * INTERIOR_MARGIN
 
 
-def object_samples(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def object_samples(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Generator,
+                   spacing: float = SAMPLE_SPACING_M, max_samples: int = MAX_OBJECT_SAMPLES
+                   ) -> np.ndarray:
     """(S, 3) points of the object surface for the object-in-hand test: area-weighted
-    uniform samples from ``rng``, one per SAMPLE_SPACING_M squared of surface (at most
-    MAX_OBJECT_SAMPLES). The depth they measure can fall short of the surface's deepest point
+    uniform samples from ``rng``, one per ``spacing`` squared of surface (at most
+    ``max_samples``). The depth they measure can fall short of the surface's deepest point
     by the distance from it to the nearest sample (about a spacing)."""
     tri = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
-    count = int(min(MAX_OBJECT_SAMPLES, max(256, math.ceil(area / SAMPLE_SPACING_M**2))))
+    count = int(min(max_samples, max(256, math.ceil(area / spacing**2))))
     return _seed_points(vertices, faces, None, rng, count)[0]
 
 
