@@ -178,8 +178,9 @@ class SelectConfig:
     top: int = opt(5, "robot grasps kept per object (g_f)", low=1)
     aggregate: str = opt("mean", "aggregate of a candidate's scores over the hands: mean or worst case (min)",
                          choices=("mean", "min"))
-    quality_share: float = opt(1.0, "share of the candidates, best robot-only quality first, that the net ranks "
-                                    "(1: all; the paper prunes a grasp detector's stable grasps)", low=0.01, high=1.0)
+    quality_share: float = opt(0.25, "share of the candidates, best robot-only quality first, that the net ranks "
+                                     "(the paper prunes a grasp detector's stable grasps; 0.25 was chosen on the YCB "
+                                     "mirror's cross-validation, docs/evaluation.md; 1: all)", low=0.01, high=1.0)
     hands: str = opt("predicted", "hands the net selects against: predicted (made from the predicted region, "
                                   "region.h5: the object's annotation is ground truth for scoring only), none (made "
                                   "with no region) or run (the run's hands.h5, made from the annotation where there is "

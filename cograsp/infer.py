@@ -56,6 +56,9 @@ MIN_OBJECT_POINTS = 32  # fewer masked pixels with depth than this: nothing to c
 MAX_DEPTH_M = 10.0  # a median masked depth above this is not metres (likely millimetres)
 MIN_DEPTH_M = 0.05
 INFER_HAND_ROUNDS = 2  # hand synthesis rounds at most (hands.rounds is for datasets)
+INFER_HAND_STEPS = 80  # Adam steps per hand round at most (hands.steps, 150, is for datasets):
+# on the main job's 8 scene frames 80 steps accepted as many hands as 150 (18 vs 17 of 32)
+# in 0.62x the hand time (BENCHMARKS.md, Inference)
 INTRINSICS_KEYS = ("fx", "fy", "cx", "cy", "width", "height")
 FRAMES = ("object", "camera", "base")
 STEPS = ("lift and find the table", "complete", "predict the human region", "synthesise hands",
@@ -590,7 +593,7 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
         hand_model, None, None, n_hands, rng, points=points, normals=normals,
         region_points=points[region] if region.any() else None, prior=h.prior,
         max_penetration_mm=h.max_penetration_mm, max_object_in_hand_mm=h.max_object_in_hand_mm,
-        min_contacts=h.min_contacts, betas_scale=h.betas_scale, steps=h.steps,
+        min_contacts=h.min_contacts, betas_scale=h.betas_scale, steps=min(h.steps, INFER_HAND_STEPS),
         # a robot waits for these: a small batch and at most INFER_HAND_ROUNDS rounds; with no
         # hand accepted the candidates are ranked by quality (info ranked_by says so)
         batch=min(h.batch, max(16, 4 * n_hands)), rounds=min(h.rounds, INFER_HAND_ROUNDS))

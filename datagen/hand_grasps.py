@@ -113,6 +113,8 @@ LIMIT_MARGIN = 0.03  # prototype angles are pulled this fraction of the range in
 CLOUD_PADDING_M = 0.02  # cloud SDF grid margin around the cloud's bounds
 CLOUD_MAX_POINTS = 600_000  # the cloud grid pitch grows until the grid fits
 CLOUD_NEIGHBOURS = 8  # nearest cloud points whose normals vote the sign
+CLOUD_QUERY_WORKERS = -1  # threads of the cloud field's neighbour queries (-1: all cores;
+# the result does not depend on it)
 REGION_PITCH_M = 0.003  # region distance grid spacing (at least the SDF's pitch)
 TORCH_THREADS = 1  # torch threads inside synthesize_hand_grasps (restored on return): the
 # loop is many small ops, which extra threads slow down (0.015 s vs 0.55 s per batch step on
@@ -543,7 +545,7 @@ def cloud_signed_distance(
     query = np.asarray(query, np.float64).reshape(-1, 3)
     tree = tree if tree is not None else cKDTree(points)
     k = min(CLOUD_NEIGHBOURS, len(points))
-    dist, near = tree.query(query, k=k)
+    dist, near = tree.query(query, k=k, workers=CLOUD_QUERY_WORKERS)
     dist, near = dist.reshape(len(query), k), near.reshape(len(query), k)
     offset = query[:, None, :] - points[near]  # (n, k, 3)
     along = np.einsum("nkc,nkc->nk", offset, normals[near])
