@@ -57,7 +57,7 @@ MAX_DEPTH_M = 10.0  # a median masked depth above this is not metres (likely mil
 MIN_DEPTH_M = 0.05
 INFER_HAND_ROUNDS = 2  # hand synthesis rounds at most (hands.rounds is for datasets)
 INFER_HAND_STEPS = 80  # Adam steps per hand round at most (hands.steps, 150, is for datasets):
-# on the main job's 8 scene frames 80 steps accepted as many hands as 150 (18 vs 17 of 32)
+# on the main job's 8 scene frames 80 steps accepted as many hands as 150 (19 vs 18 of 32)
 # in 0.62x the hand time (BENCHMARKS.md, Inference)
 INTRINSICS_KEYS = ("fx", "fy", "cx", "cy", "width", "height")
 FRAMES = ("object", "camera", "base")
