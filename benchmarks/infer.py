@@ -1,6 +1,7 @@
 """Speed of `cograsp infer`, step by step, on the rendered cluttered scenes of a run.
 
     python benchmarks/infer.py --run runs/demo [--views 1] [--robot-grasps 200] [--hands 4]
+    python benchmarks/infer.py --run runs/demo --hand-steps 150,80   # side by side
 
 For every scene of the run (``RUN/scenes/*``; the main job renders two at 640 x 480), its first
 ``--views`` views and every object of the scene with at least ``--min-pixels`` visible pixels,
@@ -10,6 +11,11 @@ seconds per step (table fit, completion, region, hands, robot grasps, scoring), 
 candidates and ranked grasps found, the predicted hands accepted (0: ranked by quality), and how far the table-aligned frame's up axis is from the
 scene's (degrees). Medians over all frames come last, beside the 5 s target. Timings are wall
 clock on this machine as it is (torch's default threads); run it on a quiet machine.
+
+``--hand-steps A,B`` runs every frame once per cap on the hand optimisation's steps
+(``cograsp.infer.INFER_HAND_STEPS``), one after the other per frame, and prints per cap the
+median hand and total seconds, the hands accepted in all, and the ratio of the medians to the
+first cap's: a comparison measured side by side in one run.
 """
 
 from __future__ import annotations
@@ -21,12 +27,51 @@ from pathlib import Path
 
 import numpy as np
 
+import cograsp.infer as infer_module
 from cograsp.config import build_config
 from cograsp.infer import infer_frame, scene_frame
 from cograsp.store import read_file
 from cograsp.training.stage import shipped_checkpoint
 
 TARGET_S = 5.0
+
+
+def frames_of(scenes, args):
+    """(scene, view, instance key, object id) of every frame the benchmark runs."""
+    out = []
+    for scene in scenes:
+        arrays, attrs = read_file(scene / "scene.h5", "scene")
+        ids = json.loads(attrs["object_ids"])
+        for view in range(min(args.views, len(arrays["depth"]))):
+            for key in range(1, len(ids) + 1):
+                if int((arrays["segmentation"][view] == key).sum()) >= args.min_pixels:
+                    out.append((scene, view, key, ids[key - 1]))
+    return out
+
+
+def compare_hand_steps(scenes, args, ckpt, cfg, caps: list[int]) -> None:
+    """Every frame once per cap on the hand steps, side by side (module doc)."""
+    frames = frames_of(scenes, args)
+    if not frames:
+        raise SystemExit("no object had enough visible pixels")
+    rows = {c: [] for c in caps}
+    first = scene_frame(*frames[0][:3])
+    infer_frame(first, checkpoint=ckpt, cfg=cfg, n_hands=args.hands, seed=1)  # warm the caches
+    for scene, view, key, oid in frames:
+        frame = scene_frame(scene, view, key)
+        for cap in caps:
+            infer_module.INFER_HAND_STEPS = cap
+            inf = infer_frame(frame, checkpoint=ckpt, cfg=cfg, n_hands=args.hands, seed=key)
+            rows[cap].append((inf.timings["hands_s"], inf.timings["total_s"], int(inf.info["n_hands"])))
+            print(f"{scene.name} v{view} {oid:28s} steps {cap:4d}  hands {rows[cap][-1][0]:6.2f} s  "
+                  f"total {rows[cap][-1][1]:6.2f} s  hands accepted {rows[cap][-1][2]}", flush=True)
+    base = caps[0]
+    med = {c: (statistics.median(r[0] for r in rows[c]), statistics.median(r[1] for r in rows[c]))
+           for c in caps}
+    for c in caps:
+        print(f"steps {c:4d}: median hands {med[c][0]:.2f} s ({med[c][0] / med[base][0]:.2f}x), total "
+              f"{med[c][1]:.2f} s ({med[c][1] / med[base][1]:.2f}x), hands accepted "
+              f"{sum(r[2] for r in rows[c])} of {args.hands * len(frames)}")
 
 
 def main() -> None:
@@ -38,33 +83,31 @@ def main() -> None:
     parser.add_argument("--hands", type=int, default=4)
     parser.add_argument("--min-pixels", type=int, default=300, help="skip objects seen by fewer pixels")
     parser.add_argument("--json", type=Path, help="write every row here")
+    parser.add_argument("--hand-steps", default="", help="compare these caps on the hand steps, e.g. 150,80")
     args = parser.parse_args()
     ckpt = args.checkpoint or shipped_checkpoint()
     scenes = sorted(p for p in (args.run / "scenes").iterdir() if (p / "scene.h5").is_file())
     if not scenes:
         raise SystemExit(f"{args.run}: no rendered scenes (run the pipeline with render.scenes > 0)")
     cfg = build_config(explicit={"robot": {"num": args.robot_grasps}})  # as `cograsp infer` does
+    if args.hand_steps:
+        compare_hand_steps(scenes, args, ckpt, cfg, [int(x) for x in args.hand_steps.split(",")])
+        return
     steps = ("table_s", "complete_s", "region_s", "hands_s", "robot_s", "score_s", "total_s")
     print(f"{'frame':44s} " + " ".join(f"{s.removesuffix('_s'):>8s}" for s in steps)
           + f" {'cand':>5s} {'ranked':>6s} {'hands':>5s} {'up err':>7s}")
     rows = []
-    for scene in scenes:
-        arrays, attrs = read_file(scene / "scene.h5", "scene")
-        ids = json.loads(attrs["object_ids"])
-        for view in range(min(args.views, len(arrays["depth"]))):
-            for key in range(1, len(ids) + 1):
-                if int((arrays["segmentation"][view] == key).sum()) < args.min_pixels:
-                    continue
-                frame = scene_frame(scene, view, key)
-                inf = infer_frame(frame, checkpoint=ckpt, cfg=cfg, n_hands=args.hands, seed=key)
-                up_true = frame.camera_from_base[:3, 2]
-                up_err = float(np.degrees(np.arccos(np.clip(inf.camera_from_object[:3, 2] @ up_true, -1, 1))))
-                row = {"frame": f"{scene.name} v{view} {ids[key - 1]}", **inf.timings,
-                       "candidates": len(inf.robot.poses), "ranked": len(inf.ranking),
-                       "hands": int(inf.info["n_hands"]), "up_err_deg": up_err}
-                rows.append(row)
-                print(f"{row['frame']:44s} " + " ".join(f"{row[s]:8.2f}" for s in steps)
-                      + f" {row['candidates']:5d} {row['ranked']:6d} {row['hands']:5d} {up_err:7.3f}", flush=True)
+    for scene, view, key, oid in frames_of(scenes, args):
+        frame = scene_frame(scene, view, key)
+        inf = infer_frame(frame, checkpoint=ckpt, cfg=cfg, n_hands=args.hands, seed=key)
+        up_true = frame.camera_from_base[:3, 2]
+        up_err = float(np.degrees(np.arccos(np.clip(inf.camera_from_object[:3, 2] @ up_true, -1, 1))))
+        row = {"frame": f"{scene.name} v{view} {oid}", **inf.timings,
+               "candidates": len(inf.robot.poses), "ranked": len(inf.ranking),
+               "hands": int(inf.info["n_hands"]), "up_err_deg": up_err}
+        rows.append(row)
+        print(f"{row['frame']:44s} " + " ".join(f"{row[s]:8.2f}" for s in steps)
+              + f" {row['candidates']:5d} {row['ranked']:6d} {row['hands']:5d} {up_err:7.3f}", flush=True)
     if not rows:
         raise SystemExit("no object had enough visible pixels")
     med = {s: statistics.median(r[s] for r in rows) for s in steps}

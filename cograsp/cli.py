@@ -1085,7 +1085,6 @@ def _pipeline_training(run: Path, objects: str | None, force: bool, steps: list[
     # which never saw the embedded default set); the run's own net shows training
     from cograsp.training.stage import refuse_seen, resolve_checkpoint, test_objects
 
-    sel_cfg = cfg
     sel_ckpt = resolve_checkpoint(cfg.select.checkpoint)
     try:  # the tables report the run's test objects: only they are selected and checked here
         tested = [o for o in test_objects(ckpt) if o in set(folder.units("robot"))]
@@ -1096,13 +1095,13 @@ def _pipeline_training(run: Path, objects: str | None, force: bool, steps: list[
     if not tested:
         console.print("[yellow]selection, tables and pick checks skipped:[/] no test object has robot grasps")
         return
-    _run_and_report(run, ["select"], ",".join(tested), sel_cfg, force)
+    _run_and_report(run, ["select"], ",".join(tested), cfg, force)
     if "evaluate" in steps:
         table = folder.reports / "table1.md"
         made = max(ckpt.stat().st_mtime, sel_ckpt.stat().st_mtime if sel_ckpt.is_file() else 0.0)
         if force or not table.is_file() or table.stat().st_mtime < made:
             try:
-                md, _, _ = evaluate_run(RunFolder(run), sel_ckpt, sel_cfg, objects=tested)
+                md, _, _ = evaluate_run(RunFolder(run), sel_ckpt, cfg, objects=tested)
             except DataError as exc:  # e.g. no test object has a robot grasp
                 console.print(f"[yellow]table 1 skipped:[/] {escape(str(exc))}")
             else:
@@ -1111,7 +1110,7 @@ def _pipeline_training(run: Path, objects: str | None, force: bool, steps: list[
     if "check" in steps:
         from cograsp.labelers.check_stage import picks_report
 
-        _run_and_report(run, CHECK_STAGES, ",".join(tested), sel_cfg, force)
+        _run_and_report(run, CHECK_STAGES, ",".join(tested), cfg, force)
         try:
             md, _, _ = picks_report(RunFolder(run), objects=tested)  # a fresh view of the manifest
         except DataError as exc:  # e.g. no object has a grasp to check

@@ -33,8 +33,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from cograsp.errors import DataError
 
 DEFAULT_SEEDS = (1, 2, 3, 4, 5, 6)
@@ -70,10 +68,14 @@ def test_metrics(checkpoint: Path, sources: list[Path], test_objects: list[str],
 
     from cograsp.labelers.reader import PairDataset, PairIndex
     from cograsp.run import RunFolder
-    from cograsp.training.train import INPUT_KEYS, classification_metrics, collate_pairs, load_model
+    from cograsp.training.train import (
+        classification_metrics,
+        collate_pairs,
+        load_model,
+        predict_pairs,
+    )
 
     model = load_model(checkpoint)
-    model.eval()
     out: dict[str, Any] = {}
     labelled = {s: set(RunFolder(s).units("labels")) for s in sources}
     for name, srcs in (("all", sources), *((s.name, [s]) for s in sources)):
@@ -83,13 +85,10 @@ def test_metrics(checkpoint: Path, sources: list[Path], test_objects: list[str],
         index = PairIndex.from_sources(srcs, objects=objects)
         ds = PairDataset(index, n_gripper_points=cfg.robot.n_points, n_hand_points=cfg.hands.n_points,
                          n_object_points=cfg.complete.n_points)
-        probs, labels = [], []
         torch.manual_seed(0)
-        with torch.no_grad():
-            for batch in DataLoader(ds, batch_size=64, shuffle=False, collate_fn=collate_pairs):
-                probs.append(torch.sigmoid(model(*(batch[k] for k in INPUT_KEYS))).numpy())
-                labels.append(batch["label"].numpy())
-        m = classification_metrics(np.concatenate(probs), np.concatenate(labels))
+        probs, labels = predict_pairs(model, DataLoader(ds, batch_size=64, shuffle=False,
+                                                        collate_fn=collate_pairs))
+        m = classification_metrics(probs, labels)
         out[name] = {**m, "objects": objects}
     return out
 

@@ -431,12 +431,10 @@ def _same_run(a: TrainSettings, b: TrainSettings) -> list[str]:
 # ---------------------------------------------------------------------------------------------
 # Training
 # ---------------------------------------------------------------------------------------------
-def _evaluate(model: torch.nn.Module, ds: Dataset, cfg: TrainSettings, dev: torch.device,
-              dd: _Dist) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    """Probabilities and labels of the whole validation set (gathered to every rank)."""
-    rows = list(range(dd.rank, len(ds), dd.world))  # contiguous-free shard, no padding
-    loader = DataLoader(torch.utils.data.Subset(ds, rows), batch_size=cfg.val_batch_size,
-                        shuffle=False, num_workers=cfg.num_workers, collate_fn=collate_pairs)  # fmt: skip
+def predict_pairs(model: torch.nn.Module, loader, dev: torch.device | str = "cpu"
+                  ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Probabilities and labels (n,) of every pair a loader of :func:`collate_pairs` batches
+    yields, in order (the model in eval mode, no gradients)."""
     probs, labels = [], []
     model.eval()
     with torch.no_grad():
@@ -446,6 +444,16 @@ def _evaluate(model: torch.nn.Module, ds: Dataset, cfg: TrainSettings, dev: torc
             labels.append(batch["label"].numpy())
     p = np.concatenate(probs) if probs else np.zeros(0)
     y = np.concatenate(labels) if labels else np.zeros(0)
+    return p, y
+
+
+def _evaluate(model: torch.nn.Module, ds: Dataset, cfg: TrainSettings, dev: torch.device,
+              dd: _Dist) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Probabilities and labels of the whole validation set (gathered to every rank)."""
+    rows = list(range(dd.rank, len(ds), dd.world))  # contiguous-free shard, no padding
+    loader = DataLoader(torch.utils.data.Subset(ds, rows), batch_size=cfg.val_batch_size,
+                        shuffle=False, num_workers=cfg.num_workers, collate_fn=collate_pairs)  # fmt: skip
+    p, y = predict_pairs(model, loader, dev)
     if dd.enabled:
         import torch.distributed as dist
 
