@@ -58,7 +58,7 @@ MIN_DEPTH_M = 0.05
 INFER_HAND_ROUNDS = 2  # hand synthesis rounds at most (hands.rounds is for datasets)
 INFER_HAND_STEPS = 80  # Adam steps per hand round at most (hands.steps, 150, is for datasets):
 # on the main job's 8 scene frames 80 steps accepted as many hands as 150 (19 vs 18 of 32)
-# in 0.62x the hand time (BENCHMARKS.md, Inference)
+# in 0.53x the hand time, side by side (benchmarks/infer.py --hand-steps; BENCHMARKS.md)
 INTRINSICS_KEYS = ("fx", "fy", "cx", "cy", "width", "height")
 FRAMES = ("object", "camera", "base")
 STEPS = ("lift and find the table", "complete", "predict the human region", "synthesise hands",
