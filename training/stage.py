@@ -215,6 +215,8 @@ def selection_hands(ctx: UnitContext) -> tuple[np.ndarray, str]:
 
 
 def _stage_inputs(ctx: UnitContext, robot: dict, robot_attrs: dict):
+    """The select stage's net inputs from the unit's robot grasps (read by the caller): the
+    object cloud, every candidate's gripper points, the selection hands and their source."""
     from cograsp.datagen.gripper import gripper_points, load_gripper
     from cograsp.labelers.reader import object_point_ids
 
@@ -224,7 +226,7 @@ def _stage_inputs(ctx: UnitContext, robot: dict, robot_attrs: dict):
                         robot["openings"], n=ctx.cfg.robot.n_points)
          if len(robot["poses"]) else np.zeros((0, ctx.cfg.robot.n_points, 3)))
     h, source = selection_hands(ctx) if len(robot["poses"]) else (np.zeros((0, ctx.cfg.hands.n_points, 3)), "none")
-    return robot, points.astype(np.float32), g.astype(np.float32), h.astype(np.float32), source
+    return points.astype(np.float32), g.astype(np.float32), h.astype(np.float32), source
 
 
 def select_stage(ctx: UnitContext) -> Product:
@@ -245,7 +247,7 @@ def select_stage(ctx: UnitContext) -> Product:
     if not ckpt.is_file():
         raise DataError(f"select: checkpoint {ckpt} not found; train first (`cograsp train`) or "
                         "pass --checkpoint")
-    robot, points, g, h, hands_source = _stage_inputs(ctx, robot, robot_attrs)
+    points, g, h, hands_source = _stage_inputs(ctx, robot, robot_attrs)
     m, n = len(g), len(h)
     if m == 0 or n == 0:
         indices = np.zeros(0, np.int64)
@@ -409,11 +411,12 @@ def run_net(run_root: Path, given: str | Path | None = None) -> Path:
     run_root = Path(run_root)
     if given is None:
         folds = run_root / "training" / "folds" / FOLDS_FILE
-        saved = RunFolder(run_root).load_config() if run_root.is_dir() else None
         if folds.is_file():
             given = folds
-        elif saved is not None and saved.select.checkpoint:
-            given = saved.select.checkpoint
+        elif run_root.is_dir():
+            saved = RunFolder(run_root).load_config()
+            if saved is not None and saved.select.checkpoint:
+                given = saved.select.checkpoint
     return resolve_checkpoint(given)
 
 
