@@ -25,7 +25,7 @@ from cograsp.errors import CograspError
 from cograsp.executors import make_executor
 from cograsp.run import Entry, RunFolder
 from cograsp.seeds import rng_for
-from cograsp.store import provenance, read_file, write_file
+from cograsp.store import provenance, read_file, sha256_file, write_file
 
 log = logging.getLogger(__name__)
 
@@ -293,16 +293,56 @@ def _run_one(run: RunFolder, stage: Stage, object_ids: list[str], cfg: Config, e
     for unit, msg in summary.failed.items():
         run.record_failure(stage.name, unit, msg)
     reporter.start(stage.name, len(tasks), len(summary.skipped))
-    for out in ex.map(execute, tasks, fail_fast=cfg.run.fail_fast):
-        task: Task = out.item
-        if out.ok:
-            run.record(run.rel_path(task.unit, stage.kind), out.value)
-            summary.done.append(task.unit)
-        else:
-            summary.failed[task.unit] = out.error or "failed"
-            run.record_failure(stage.name, task.unit, summary.failed[task.unit])
-            if out.detail:
-                log.debug("%s %s:\n%s", stage.name, task.unit, out.detail)
-        reporter.advance(stage.name, task.unit, out.ok)
+    unrecorded = {t.unit: t for t in tasks}
+    before = {t.unit: _file_state(run.path(t.unit, stage.kind)) for t in tasks}
+    try:
+        for out in ex.map(execute, tasks, fail_fast=cfg.run.fail_fast):
+            task: Task = out.item
+            if out.ok:
+                run.record(run.rel_path(task.unit, stage.kind), out.value)
+                summary.done.append(task.unit)
+            else:
+                summary.failed[task.unit] = out.error or "failed"
+                run.record_failure(stage.name, task.unit, summary.failed[task.unit])
+                if out.detail:
+                    log.debug("%s %s:\n%s", stage.name, task.unit, out.detail)
+            unrecorded.pop(task.unit, None)
+            reporter.advance(stage.name, task.unit, out.ok)
+    except KeyboardInterrupt:
+        # A unit can finish its file (renamed into place) before its result reaches this loop,
+        # or, when only this process got the signal, while the pool winds down: stop every
+        # worker first, then record what they finished, so the run stays valid and resumes.
+        ex.close()
+        for task in unrecorded.values():
+            _record_finished(run, stage, task, before[task.unit])
+        raise
     reporter.finish(stage.name)
     return summary
+
+
+def _file_state(path: Path) -> tuple[int, int, int] | None:
+    """(inode, mtime, size) of ``path``, None if missing: an atomic rename changes the inode."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return None
+    return st.st_ino, st.st_mtime_ns, st.st_size
+
+
+def _record_finished(run: RunFolder, stage: Stage, task: Task, before: tuple[int, int, int] | None) -> None:
+    """Record ``task``'s output if a worker put it in place during this run (its file changed
+    since the task was planned) and it reads back whole; anything else is left as it was."""
+    path = run.path(task.unit, stage.kind)
+    state = _file_state(path)
+    if state is None or state == before:
+        return
+    try:
+        read_file(path, stage.kind)
+    except (CograspError, OSError) as exc:
+        log.warning("%s: finished as the run was interrupted but does not read back (%s); "
+                    "not recorded, the next run recomputes it", path, exc)
+        return
+    run.record(run.rel_path(task.unit, stage.kind),
+               Entry(unit=task.unit, stage=stage.name, kind=stage.kind, sha256=sha256_file(path),
+                     config_hash=task.config_hash, inputs=task.inputs))
+    log.info("%s: finished as the run was interrupted; recorded", path)

@@ -183,3 +183,39 @@ def test_process_pool_equals_serial(tmp_path):
     assert all(not s.failed for s in summaries)
     for unit in ids:
         np.testing.assert_array_equal(_values(serial, unit, "toy2"), _values(pool, unit, "toy2"))
+
+
+@pytest.mark.parametrize("executor", ["serial", "process"])
+def test_ctrl_c_before_a_finished_unit_is_recorded_keeps_it_recorded(tmp_path, monkeypatch, executor):
+    """The race of a Ctrl-C: a unit's file is renamed into place but the signal lands before
+    the command records it (here: the first record raises it). The interrupted stage stops its
+    workers, then records every file they finished, so the run stays valid; a rerun computes
+    only what is missing and ends with the uninterrupted run's values."""
+    from cograsp.inspect import inspect_run
+
+    ids = [f"k/{i}" for i in range(4)]
+    cfg = build_config(preset="tiny")
+    run = RunFolder(tmp_path / "run")
+    real_record, calls = RunFolder.record, []
+
+    def record(self, rel, entry):
+        calls.append(rel)
+        if len(calls) == 1:
+            raise KeyboardInterrupt
+        real_record(self, rel, entry)
+
+    monkeypatch.setattr(RunFolder, "record", record)
+    with pytest.raises(KeyboardInterrupt):
+        run_stages(run, ["toy"], ids, cfg, executor=executor, workers=2)
+    monkeypatch.setattr(RunFolder, "record", real_record)
+    written = {u for u in ids if run.path(u, "toy").is_file()}
+    assert written  # at least the unit whose record was interrupted
+    on_disk = RunFolder(run.root)
+    assert {e.unit for e in on_disk.files.values()} == written
+    assert inspect_run(run.root).problems == []
+    again = run_stages(RunFolder(run.root), ["toy"], ids, cfg, executor="serial")[0]
+    assert sorted(again.skipped) == sorted(written) and sorted(again.done) == sorted(set(ids) - written)
+    reference = RunFolder(tmp_path / "reference")
+    run_stages(reference, ["toy"], ids, cfg, executor="serial")
+    for unit in ids:
+        np.testing.assert_array_equal(_values(run, unit), _values(reference, unit))
