@@ -375,7 +375,8 @@ class Inference:
         the hands
     hands : the predicted human grasps (:class:`~cograsp.datagen.hand_grasps.HandGrasps`)
     robot : every robot candidate (:class:`~cograsp.datagen.robot_grasps.RobotGrasps`)
-    scores : (M,) ĉ per candidate (aggregated over the hands); pair_scores : (M, N)
+    scores : (M,) ĉ per candidate (aggregated over the hands); pair_scores : (M, N); the net
+        scores only the candidates the quality gate admits (NaN for the others)
     ranking : (R,) candidate rows, best first (the eligible ones: select.quality_share)
     timings : seconds per step; info : settings and outcomes (JSON-serialisable)
     depth, intrinsics : the input image and camera (for viewing; not written)
@@ -626,7 +627,7 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
         hp = np.asarray(hands.vertices)[:, hand_point_ids(hand_model, h.n_points)].astype(np.float32)
         eligible = quality_gate(robot.quality, cfg.select.quality_share)
         sel = select_grasps(model, points.astype(np.float32), g, hp, top=int(eligible.sum()),
-                            aggregate=cfg.select.aggregate, eligible=eligible)
+                            aggregate=cfg.select.aggregate, eligible=eligible, score_all=False)
         scores, pair_scores, ranking = sel.scores, sel.pair_scores, sel.indices
     else:
         scores = np.zeros(0, np.float32)

@@ -11,10 +11,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 SCHEMA_MAJOR = 1
-SCHEMA_MINOR = 4  # 1.1: hands.h5 object_in_hand_mm (two-way penetration); 1.2: region.h5;
+SCHEMA_MINOR = 5  # 1.1: hands.h5 object_in_hand_mm (two-way penetration); 1.2: region.h5;
 # 1.3: hands.h5 held (hold test); completion.h5 view, model, model_sha256, normals (completion
 # methods other than oracle); 1.4: inference.h5 (cograsp infer); hands.h5 source, region_points,
-# region_oracle (hands.source); robot.h5 contacts, collision (perception-fed robot grasps)
+# region_oracle (hands.source); robot.h5 contacts, collision (perception-fed robot grasps);
+# 1.5: inference.h5 robot/pair_scores NaN (and robot/scores) outside the quality gate (not scored)
 SCHEMA = f"cograsp/{SCHEMA_MAJOR}.{SCHEMA_MINOR}"
 
 # Root attributes every file carries (DESIGN.md "Data").
@@ -312,9 +313,11 @@ INFERENCE = FileKind(
         Dataset("robot/openings", "f8", ("M",), "gripper opening at the grasp, metres"),
         Dataset("robot/widths", "f8", ("M",), "object width between the contacts, metres"),
         Dataset("robot/quality", "f8", ("M",), "robot-only quality (Ferrari-Canny epsilon)"),
-        Dataset("robot/scores", "f4", ("M",), "pruning-net score c-hat, aggregated over the hands (NaN when no "
+        Dataset("robot/scores", "f4", ("M",), "pruning-net score c-hat, aggregated over the hands (NaN for a "
+                "candidate outside the quality gate, which the net does not score, and for all when no "
                 "predicted hand was accepted: info ranked_by says the ranking is by quality then)", allow_nan=True),
-        Dataset("robot/pair_scores", "f4", ("M", "H"), "c-hat of every (candidate, hand) pair"),
+        Dataset("robot/pair_scores", "f4", ("M", "H"), "c-hat of every (candidate, hand) pair (NaN for a "
+                "candidate outside the quality gate; since cograsp/1.5)", allow_nan=True),
         Dataset("robot/ranking", "i8", ("R",), "candidate rows, best first (those the quality gate admits)"),
         Dataset("hands/vertices", "f4", ("H", "V", 3), "the predicted human grasps' hand surfaces", "object"),
         Dataset("hands/faces", "i8", ("Fh", 3), "hand triangles"),

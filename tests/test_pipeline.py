@@ -603,6 +603,10 @@ def test_infer_round_trips_on_a_rendered_scene(tiny_run, tmp_path):
     assert doc["checkpoint_saw_object"] == (oid in split["train_objects"] + split["val_objects"])
     c_hat = [g["c_hat"] for g in doc["grasps"]]
     assert c_hat == sorted(c_hat, reverse=True) and all(0 <= c <= 1 for c in c_hat)
+    # the net scored the quality gate's candidates only: those are the ranked ones, NaN elsewhere
+    scored = ~np.isnan(inf["robot/pair_scores"]).any(axis=1)
+    assert set(np.flatnonzero(scored)) == set(inf["robot/ranking"].tolist())
+    assert np.isnan(inf["robot/scores"][~scored]).all()
     # frames: the scene's world is the base; the table found is its z = 0, up is its +z
     base_from_object = inf["base_from_object"]
     assert np.allclose(base_from_object[:3, 2], [0, 0, 1], atol=0.02)

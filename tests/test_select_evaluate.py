@@ -242,6 +242,13 @@ def test_quality_gate_keeps_the_best_share_and_selection_stays_inside_it():
     gated = select_grasps(net, obj, G, H, top=5, eligible=quality_gate(q, 0.5))
     assert set(gated.indices.tolist()) == {1, 2, 3} and len(all_.indices) == 5
     np.testing.assert_array_equal(gated.scores, all_.scores)  # every candidate still scored
+    # scoring only the gate's candidates (what infer does): the same picks, NaN outside it
+    only = select_grasps(net, obj, G, H, top=5, eligible=quality_gate(q, 0.5), score_all=False)
+    np.testing.assert_array_equal(only.indices, gated.indices)
+    inside = quality_gate(q, 0.5)
+    # (equal up to float32 rounding: the batches hold other pairs)
+    np.testing.assert_allclose(only.pair_scores[inside], all_.pair_scores[inside], rtol=0, atol=1e-6)
+    assert np.isnan(only.pair_scores[~inside]).all() and np.isnan(only.scores[~inside]).all()
 
 
 # -- which net, and which objects a table may report ----------------------------------------

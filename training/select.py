@@ -31,8 +31,9 @@ class Selection:
     """The kept grasps of one object.
 
     indices : (P,) int64, candidate rows, best first (ties: lower row first)
-    scores : (M,) float32, each candidate's aggregated ĉ over the hands, in [0, 1]
-    pair_scores : (M, N) float32, ĉ of every (candidate, hand) pair, in [0, 1]
+    scores : (M,) float32, each candidate's aggregated ĉ over the hands, in [0, 1] (NaN for a
+        candidate that was not scored: ``select_grasps(..., score_all=False)``)
+    pair_scores : (M, N) float32, ĉ of every (candidate, hand) pair, in [0, 1] (NaN likewise)
     aggregate : "mean" | "min"
     """
 
@@ -142,6 +143,7 @@ def select_grasps(
     aggregate: str = "mean",
     batch: int = DEFAULT_BATCH,
     eligible: np.ndarray | None = None,
+    score_all: bool = True,
 ) -> Selection:
     """Keep the ``top`` robot candidates the network finds most compatible with the hands.
 
@@ -149,11 +151,20 @@ def select_grasps(
     object frame, metres; ``hand_points`` are the predicted human grasps of the object.
     top : grasps to keep (``P = min(top, #eligible)``); aggregate : "mean" or "min" over hands;
     batch : pairs per forward pass; eligible : (M,) bool, the candidates the net may keep
-    (e.g. :func:`quality_gate`; None: all). ``scores`` still covers every candidate.
+    (e.g. :func:`quality_gate`; None: all). ``scores`` covers every candidate unless
+    ``score_all`` is False: then only the eligible ones are scored (the rest NaN), the same
+    kept grasps at ``share`` of the cost (what a robot waiting on ``cograsp infer`` wants;
+    datasets keep every score, for the tables that rank all candidates).
     """
     if aggregate not in AGGREGATES:
         raise ConfigError(f"aggregate must be one of {', '.join(AGGREGATES)}, got {aggregate!r}")
-    ps = score_pairs(model, object_points, robot_gripper_points, hand_points, batch=batch)
+    if score_all or eligible is None:
+        ps = score_pairs(model, object_points, robot_gripper_points, hand_points, batch=batch)
+    else:
+        rows = np.flatnonzero(eligible)
+        ps = np.full((len(eligible), len(hand_points)), np.nan, np.float32)
+        ps[rows] = score_pairs(model, object_points, np.asarray(robot_gripper_points)[rows], hand_points,
+                               batch=batch)
     scores = aggregate_scores(ps, aggregate)
     return Selection(gated_top(scores, top, eligible), scores, ps, aggregate)
 
