@@ -2,6 +2,7 @@
 
     python benchmarks/infer.py --run runs/demo [--views 1] [--robot-grasps 200] [--hands 4]
     python benchmarks/infer.py --run runs/demo --hand-steps 150,80   # side by side
+    python benchmarks/infer.py --run runs/demo --score-all           # side by side
 
 For every scene of the run (``RUN/scenes/*``; the main job renders two at 640 x 480), its first
 ``--views`` views and every object of the scene with at least ``--min-pixels`` visible pixels,
@@ -14,8 +15,10 @@ clock on this machine as it is (torch's default threads); run it on a quiet mach
 
 ``--hand-steps A,B`` runs every frame once per cap on the hand optimisation's steps
 (``cograsp.infer.INFER_HAND_STEPS``), one after the other per frame, and prints per cap the
-median hand and total seconds, the hands accepted in all, and the ratio of the medians to the
-first cap's: a comparison measured side by side in one run.
+median hand, scoring and total seconds, the hands accepted in all, and the ratio of the
+medians to the first cap's: a comparison measured side by side in one run. ``--score-all``
+compares the same way the net scoring every candidate (``INFER_SCORE_ALL``, as datasets do)
+with scoring only the quality gate's (infer's default; the same ranking).
 """
 
 from __future__ import annotations
@@ -49,29 +52,40 @@ def frames_of(scenes, args):
     return out
 
 
-def compare_hand_steps(scenes, args, ckpt, cfg, caps: list[int]) -> None:
-    """Every frame once per cap on the hand steps, side by side (module doc)."""
+def compare(scenes, args, ckpt, cfg, variants: list[tuple[str, dict[str, object]]]) -> None:
+    """Every frame once per variant (settings of :mod:`cograsp.infer`'s module constants), one
+    after the other per frame, side by side (module doc); the constants are restored after."""
     frames = frames_of(scenes, args)
     if not frames:
         raise SystemExit("no object had enough visible pixels")
-    rows = {c: [] for c in caps}
-    first = scene_frame(*frames[0][:3])
-    infer_frame(first, checkpoint=ckpt, cfg=cfg, n_hands=args.hands, seed=1)  # warm the caches
-    for scene, view, key, oid in frames:
-        frame = scene_frame(scene, view, key)
-        for cap in caps:
-            infer_module.INFER_HAND_STEPS = cap
-            inf = infer_frame(frame, checkpoint=ckpt, cfg=cfg, n_hands=args.hands, seed=key)
-            rows[cap].append((inf.timings["hands_s"], inf.timings["total_s"], int(inf.info["n_hands"])))
-            print(f"{scene.name} v{view} {oid:28s} steps {cap:4d}  hands {rows[cap][-1][0]:6.2f} s  "
-                  f"total {rows[cap][-1][1]:6.2f} s  hands accepted {rows[cap][-1][2]}", flush=True)
-    base = caps[0]
-    med = {c: (statistics.median(r[0] for r in rows[c]), statistics.median(r[1] for r in rows[c]))
-           for c in caps}
-    for c in caps:
-        print(f"steps {c:4d}: median hands {med[c][0]:.2f} s ({med[c][0] / med[base][0]:.2f}x), total "
-              f"{med[c][1]:.2f} s ({med[c][1] / med[base][1]:.2f}x), hands accepted "
-              f"{sum(r[2] for r in rows[c])} of {args.hands * len(frames)}")
+    names = sorted({k for _, v in variants for k in v})
+    saved = {k: getattr(infer_module, k) for k in names}
+    rows: dict[str, list[tuple[float, float, float, int]]] = {label: [] for label, _ in variants}
+    try:
+        first = scene_frame(*frames[0][:3])
+        infer_frame(first, checkpoint=ckpt, cfg=cfg, n_hands=args.hands, seed=1)  # warm the caches
+        for scene, view, key, oid in frames:
+            frame = scene_frame(scene, view, key)
+            for label, settings in variants:
+                for k in names:
+                    setattr(infer_module, k, settings.get(k, saved[k]))
+                inf = infer_frame(frame, checkpoint=ckpt, cfg=cfg, n_hands=args.hands, seed=key)
+                t = inf.timings
+                rows[label].append((t["hands_s"], t["score_s"], t["total_s"], int(inf.info["n_hands"])))
+                print(f"{scene.name} v{view} {oid:28s} {label:14s} hands {t['hands_s']:6.2f} s  "
+                      f"score {t['score_s']:6.2f} s  total {t['total_s']:6.2f} s  "
+                      f"hands accepted {rows[label][-1][3]}", flush=True)
+    finally:
+        for k, v in saved.items():
+            setattr(infer_module, k, v)
+    base = variants[0][0]
+    med = {label: [statistics.median(r[i] for r in rows[label]) for i in range(3)] for label in rows}
+    for label in rows:
+        h, sc, tot = med[label]
+        print(f"{label:14s}: median hands {h:.2f} s ({h / med[base][0]:.2f}x), score {sc:.2f} s "
+              f"({sc / max(med[base][1], 1e-9):.2f}x), total {tot:.2f} s ({tot / med[base][2]:.2f}x), "
+              f"max total {max(r[2] for r in rows[label]):.2f} s, hands accepted "
+              f"{sum(r[3] for r in rows[label])} of {args.hands * len(frames)}")
 
 
 def main() -> None:
@@ -84,6 +98,8 @@ def main() -> None:
     parser.add_argument("--min-pixels", type=int, default=300, help="skip objects seen by fewer pixels")
     parser.add_argument("--json", type=Path, help="write every row here")
     parser.add_argument("--hand-steps", default="", help="compare these caps on the hand steps, e.g. 150,80")
+    parser.add_argument("--score-all", action="store_true",
+                        help="compare scoring every candidate with scoring the quality gate's only")
     args = parser.parse_args()
     ckpt = args.checkpoint or shipped_checkpoint()
     scenes = sorted(p for p in (args.run / "scenes").iterdir() if (p / "scene.h5").is_file())
@@ -91,7 +107,12 @@ def main() -> None:
         raise SystemExit(f"{args.run}: no rendered scenes (run the pipeline with render.scenes > 0)")
     cfg = build_config(explicit={"robot": {"num": args.robot_grasps}})  # as `cograsp infer` does
     if args.hand_steps:
-        compare_hand_steps(scenes, args, ckpt, cfg, [int(x) for x in args.hand_steps.split(",")])
+        compare(scenes, args, ckpt, cfg, [(f"steps {c}", {"INFER_HAND_STEPS": int(c)})
+                                          for c in args.hand_steps.split(",")])
+        return
+    if args.score_all:
+        compare(scenes, args, ckpt, cfg, [("score all", {"INFER_SCORE_ALL": True}),
+                                          ("score gated", {"INFER_SCORE_ALL": False})])
         return
     steps = ("table_s", "complete_s", "region_s", "hands_s", "robot_s", "score_s", "total_s")
     print(f"{'frame':44s} " + " ".join(f"{s.removesuffix('_s'):>8s}" for s in steps)

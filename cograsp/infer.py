@@ -59,6 +59,8 @@ INFER_HAND_ROUNDS = 2  # hand synthesis rounds at most (hands.rounds is for data
 INFER_HAND_STEPS = 80  # Adam steps per hand round at most (hands.steps, 150, is for datasets):
 # on the main job's 8 scene frames 80 steps accepted as many hands as 150 (19 vs 18 of 32)
 # in 0.53x the hand time, side by side (benchmarks/infer.py --hand-steps; BENCHMARKS.md)
+INFER_SCORE_ALL = False  # the net scores only the quality gate's candidates (the same ranking;
+# True scores every candidate, as datasets do: benchmarks/infer.py --score-all compares both)
 INTRINSICS_KEYS = ("fx", "fy", "cx", "cy", "width", "height")
 FRAMES = ("object", "camera", "base")
 STEPS = ("lift and find the table", "complete", "predict the human region", "synthesise hands",
@@ -627,7 +629,7 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
         hp = np.asarray(hands.vertices)[:, hand_point_ids(hand_model, h.n_points)].astype(np.float32)
         eligible = quality_gate(robot.quality, cfg.select.quality_share)
         sel = select_grasps(model, points.astype(np.float32), g, hp, top=int(eligible.sum()),
-                            aggregate=cfg.select.aggregate, eligible=eligible, score_all=False)
+                            aggregate=cfg.select.aggregate, eligible=eligible, score_all=INFER_SCORE_ALL)
         scores, pair_scores, ranking = sel.scores, sel.pair_scores, sel.indices
     else:
         scores = np.zeros(0, np.float32)
