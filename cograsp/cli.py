@@ -1045,10 +1045,13 @@ def pipeline(
 
 
 def _pipeline_training(run: Path, objects: str | None, force: bool, steps: list[str]) -> None:
-    """Train a small net on the run's labels, select grasps for its test objects with it, write
-    Table 1, check those picks and write Table 2 (``steps``: the prefix of POST_STEPS to run) —
-    each step skipped when its output is newer than its inputs. `cograsp select` and
-    `cograsp check` select and check any other object."""
+    """Train a small net on the run's labels (to show training), then select grasps with
+    ``select.checkpoint`` (empty: the shipped pretrained net) for the objects that net never
+    saw, write Table 1, check those picks and write Table 2 (``steps``: the prefix of
+    POST_STEPS to run) — each step skipped when its output is newer than its inputs. The
+    objects: with the shipped net, every object of the run it was not trained on (the whole
+    embedded default set); with a net that has a split (the run's own, say), its test objects.
+    `cograsp select` and `cograsp check` select and check any other object."""
     import shutil
     import time
 
@@ -1083,18 +1086,22 @@ def _pipeline_training(run: Path, objects: str | None, force: bool, steps: list[
         return
     # the selections and tables use select.checkpoint (empty: the shipped pretrained net,
     # which never saw the embedded default set); the run's own net shows training
-    from cograsp.training.stage import refuse_seen, resolve_checkpoint, test_objects
+    from cograsp.training.stage import refuse_seen, report_objects, resolve_checkpoint
 
     sel_ckpt = resolve_checkpoint(cfg.select.checkpoint)
-    try:  # the tables report the run's test objects: only they are selected and checked here
-        tested = [o for o in test_objects(ckpt) if o in set(folder.units("robot"))]
+    try:  # the tables report what the selecting net never saw: only that is selected and checked
+        tested = report_objects(sel_ckpt, sorted(folder.units("robot")))
         refuse_seen(sel_ckpt, tested)
     except DataError as exc:
         console.print(f"[yellow]selection, tables and pick checks skipped:[/] {escape(str(exc))}")
         return
     if not tested:
-        console.print("[yellow]selection, tables and pick checks skipped:[/] no test object has robot grasps")
+        console.print(f"[yellow]selection, tables and pick checks skipped:[/] no object that {sel_ckpt} "
+                      "never saw has robot grasps")
         return
+    if not _state["quiet"]:
+        console.print(f"selecting with {sel_ckpt} for the {len(tested)} object(s) it never saw; "
+                      "Table 1 and Table 2 report them", highlight=False)
     _run_and_report(run, ["select"], ",".join(tested), cfg, force)
     if "evaluate" in steps:
         table = folder.reports / "table1.md"

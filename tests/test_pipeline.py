@@ -28,9 +28,13 @@ def tiny_run(tmp_path_factory):
     run = tmp_path_factory.mktemp("runs") / "tiny"
     res = invoke("--quiet", "pipeline", "--preset", "tiny", "--out", str(run), "--executor", "serial")
     assert res.exit_code == 0, res.output
-    # the pipeline selects and checks its test objects only (`cograsp select` does the others)
-    test = json.loads((run / "training" / "split.json").read_text())["test_objects"]
-    assert RunFolder(run).units("selection") == RunFolder(run).units("picks") == test
+    # the pipeline selects and checks what its selecting net never saw: with the shipped net
+    # (trained on other objects) every built-in of the run, not only the run's own test objects
+    from cograsp.training.stage import seen_objects, shipped_checkpoint
+
+    objects = RunFolder(run).units("object")
+    assert not set(objects) & seen_objects(shipped_checkpoint())
+    assert RunFolder(run).units("selection") == RunFolder(run).units("picks") == objects
     return run
 
 
@@ -120,7 +124,7 @@ def test_completion_is_on_the_surface(tiny_run):
 
 def test_serial_and_two_workers_give_equal_datasets(tiny_run, tmp_path):
     """The data stages (the ones spread over workers) on a 2-worker pool; the steps after them
-    train in the command's process and select / check only the one test object of the tiny set
+    train in the command's process and select / check the objects the shipped net never saw
     (a slow test in test_ray.py compares the whole pipeline on the pool)."""
     pool = tmp_path / "pool"
     res = invoke("--quiet", "pipeline", "--preset", "tiny", "--out", str(pool), "--executor", "process",
@@ -212,8 +216,11 @@ def test_pipeline_streams_to_rerun_with_the_default_layout(tiny_run, tmp_path):
     run = tmp_path / "streamed"
     shutil.copytree(tiny_run, run)
     RunFolder(run).path("builtin/mug-0", "labels").unlink()  # relabel one object
-    # and check a test object again (its selection, by the shipped net, does not read labels)
-    tested = RunFolder(run).units("picks")[0]
+    # and check an object with robot-centric picks again (its selection, by the shipped net,
+    # does not read labels)
+    folder = RunFolder(run)
+    tested = next(o for o in folder.units("picks_baseline")
+                  if read_file(folder.path(o, "picks_baseline"), "picks_baseline")[0]["failure"].size)
     for kind in ("picks", "picks_baseline", "picks_candidates"):
         RunFolder(run).path(tested, kind).unlink()
     rrd = tmp_path / "run.rrd"
@@ -237,10 +244,7 @@ def test_pipeline_streams_to_rerun_with_the_default_layout(tiny_run, tmp_path):
     checked = [p for p in data if p.startswith("/world/picks/cograsp/")]
     assert checked and all(with_component(data[p], "Points3D:positions") for p in checked)
     rates = with_component(data["/picks/rates/robot-centric/success"], "Scalars:scalars")
-    folder = RunFolder(run)
-    with_picks = [o for o in folder.units("picks_baseline")
-                  if read_file(folder.path(o, "picks_baseline"), "picks_baseline")[0]["failure"].size]
-    assert with_picks and len(rates) == len(with_picks)
+    assert len(rates) == 1  # streamed: the rates of the one object checked again
 
 
 def test_check_gui_needs_a_display(tiny_run, monkeypatch):
@@ -505,7 +509,7 @@ def test_check_writes_candidates_and_table2_reports_the_named_objects(tiny_run, 
     under the same trials, with execution noise; `evaluate picks --objects` reports just those
     objects, names them, and refuses one without pick checks."""
     folder = RunFolder(tiny_run)
-    assert folder.units("picks_candidates") == folder.units("picks")  # the test objects
+    assert folder.units("picks_candidates") == folder.units("picks")  # every object
     for oid in folder.units("picks_candidates"):
         arrays, attrs = read_file(folder.path(oid, "picks_candidates"), "picks_candidates")
         robot, _ = read_file(folder.path(oid, "robot"), "robot")
@@ -519,9 +523,10 @@ def test_check_writes_candidates_and_table2_reports_the_named_objects(tiny_run, 
         assert json.loads(attrs["params"])["execution_noise"] == [0.002, 0.03]
     data = json.loads((tiny_run / "reports" / "table2.json").read_text())
     assert data["methods"] == ["cograsp", "robot-centric", "random", "candidates", "oracle"]
-    # the pipeline checks and reports its test objects only
+    # the pipeline checks and reports what its selecting net never saw: with the shipped net,
+    # every object of the run (the run's own net would report its split's test objects, below)
     test = json.loads((tiny_run / "training" / "split.json").read_text())["test_objects"]
-    assert data["object_ids"] == folder.units("picks") == test
+    assert data["object_ids"] == folder.units("picks") == folder.units("object")
     run = _selected_copy(tiny_run, tmp_path / "copy")
     res = invoke("--quiet", "check", "--run", str(run))  # every object with a selection
     assert res.exit_code == 0, res.output
