@@ -39,7 +39,12 @@ unless ``--no-off``, off) and prints:
 objects (``--ycb all --no-builtin`` for the mirror), prior on, as many rounds as it takes, and
 per object the deepest hand vertex inside the object (the synthesiser's exact measure), the
 deepest object point inside the hand by the synthesiser's own samples and by an independent,
-denser draw (1 mm spacing, seed 1), and how many hands exceed the 5 mm bounds by each.
+denser draw (1 mm spacing, seed 1), and how many hands exceed the 5 mm bounds by each;
+``synth s`` the synthesis alone. ``--object-in-hand-check dense`` runs either mode with the
+certified check (:func:`object_in_hand_certified`, ``hands.object_in_hand_check``):
+
+    python benchmarks/hand_grasps.py --sweep 1251 --ycb 024_bowl,025_mug,051_large_clamp \
+        --no-builtin [--object-in-hand-check dense]
 
 ``--save DIR`` writes each run's kept hands (vertices, pose, betas, penetration) to
 ``DIR/<object>_<prior>.npz``; ``--metrics DIR`` prints the two-way and diversity columns for
@@ -175,15 +180,16 @@ SWEEP_MAX_SAMPLES = 160_000
 SWEEP_CHUNK = 64  # hands measured together
 
 
-def sweep(model, recs: list[ObjectRecord], total: int, steps: int, batch: int) -> None:
+def sweep(model, recs: list[ObjectRecord], total: int, steps: int, batch: int, check: str = "samples") -> None:
     """The two-way depth of about ``total`` accepted hands over ``recs`` (module doc)."""
     from scipy.spatial import cKDTree
 
     per = max(1, -(-total // len(recs)))
     bound = 5.0
+    print(f"object-in-hand check: {check}")
     print(f"{'object':30s} {'hands':>5s} {'tried':>6s} {'h-in-o':>6s} {'o-in-h':>6s} "
-          f"{'o-in-h 1mm':>10s} {'>5 h-in-o':>9s} {'>5 o-in-h':>9s} {'>5 1mm':>7s} {'s':>6s}",
-          flush=True)
+          f"{'o-in-h 1mm':>10s} {'>5 h-in-o':>9s} {'>5 o-in-h':>9s} {'>5 1mm':>7s} {'s':>6s} "
+          f"{'synth s':>7s}", flush=True)
     faces = model.closed_faces.numpy()
     radii = hand_interior_radii(model)
     n_all = over = over_dense = over_h = 0
@@ -194,7 +200,8 @@ def sweep(model, recs: list[ObjectRecord], total: int, steps: int, batch: int) -
             model, rec.volume_vertices, rec.volume_faces, per,
             rng_for(0, rec.object_id, "hand-sweep"), render_vertices=rec.vertices,
             render_faces=rec.faces, region_mask=rec.region_mask, prior=True, steps=steps,
-            batch=batch, rounds=max(4, 8 * per // batch + 8))
+            batch=batch, rounds=max(4, 8 * per // batch + 8), object_in_hand_check=check)
+        synth_s = time.perf_counter() - t0
         samples = object_samples(rec.volume_vertices, rec.volume_faces, np.random.default_rng(1),
                                  spacing=SWEEP_SPACING_M, max_samples=SWEEP_MAX_SAMPLES)
         tree = cKDTree(samples)
@@ -213,7 +220,7 @@ def sweep(model, recs: list[ObjectRecord], total: int, steps: int, batch: int) -
         worst = [max(w, p) for w, p in zip(worst, peaks, strict=True)]
         print(f"{rec.object_id:30s} {n:5d} {hg.stats['n_tried']:6d} {peaks[0]:6.2f} {peaks[1]:6.2f} "
               f"{peaks[2]:10.2f} {counts[0]:9d} {counts[1]:9d} {counts[2]:7d} "
-              f"{time.perf_counter() - t0:6.0f}", flush=True)
+              f"{time.perf_counter() - t0:6.0f} {synth_s:7.0f}", flush=True)
     print(f"{'all':30s} {n_all:5d} {'':6s} {worst[0]:6.2f} {worst[1]:6.2f} {worst[2]:10.2f} "
           f"{over_h:9d} {over:9d} {over_dense:7d}")
     print(f"accepted hands with a depth > {bound:.0f} mm: {over_h} hand in object, {over} object in "
@@ -235,6 +242,8 @@ def main() -> None:
     parser.add_argument("--no-builtin", action="store_true", help="skip the built-in objects")
     parser.add_argument("--sweep", type=int, default=0,
                         help="instead: the two-way depth of about this many hands over the objects")
+    parser.add_argument("--object-in-hand-check", default="samples", choices=("samples", "dense"),
+                        help="the synthesiser's object-in-hand check (hands.object_in_hand_check)")
     args = parser.parse_args()
     ycb_ids = "all" if args.ycb == "all" else tuple(i for i in args.ycb.split(",") if i)
     model = HandModel.default()
@@ -242,7 +251,7 @@ def main() -> None:
     if args.sweep:
         with tempfile.TemporaryDirectory() as tmp:
             sweep(model, objects(Path(tmp), ycb_ids, not args.no_builtin), args.sweep,
-                  args.steps, args.batch)
+                  args.steps, args.batch, args.object_in_hand_check)
         return
     if args.metrics:
         print(f"{'object':28s} {'prior':5s} {'h-in-o':>6s} {'o-in-h':>6s} {'q std':>5s} "
@@ -283,6 +292,7 @@ def main() -> None:
                     steps=args.steps,
                     batch=args.batch,
                     rounds=args.rounds,
+                    object_in_hand_check=args.object_in_hand_check,
                 )
                 s = hg.stats
                 work = s["optimise_s"] + s["measure_s"]

@@ -130,6 +130,11 @@ class HandsConfig:
     max_penetration_mm: float = opt(5.0, "acceptance: deepest hand vertex inside the object (mm)", low=0.0)
     max_object_in_hand_mm: float = opt(5.0, "acceptance: deepest object surface point inside the hand (mm); "
                                        "catches thin parts passing between hand vertices", low=0.0)
+    object_in_hand_check: str = opt("samples", "how that depth is bounded: samples (object surface samples 2 mm "
+                                    "apart; a thin rim between two can reach ~1 mm deeper) or dense (hands that "
+                                    "pass are measured again on a 0.5 mm grid of the object faces near them and "
+                                    "accepted only when the grid's depth plus its gap is within the limit: none "
+                                    "holds the object deeper; mesh source only)", choices=("samples", "dense"))
     betas_scale: float = opt(1.0, "hand shape variety: betas = scale x N(0, I) clipped to +-2 per hand "
                              "(0: every hand the model's mean shape)", low=0.0, high=10.0)
     min_contacts: int = opt(3, "acceptance: hand vertices within the contact distance of the surface", low=0)
@@ -242,12 +247,13 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "select": {"top": 3},
         "check": {"trials": 2, "candidates": 4},
     },
-    # the main job: under 10 minutes on 2 cores
+    # the main job: about 20 minutes on 2 cores (half of it selecting and checking all 13
+    # built-ins with the shipped net)
     "default": {
         "render": {"scenes": 2},
         "train": {"epochs": 2, "max_pairs": 3000, "max_val_pairs": 1000},
         # pick checks cost ~0.5 s per grasp and trial on 2 cores: 2 grasps per method and
-        # object, 10 trials each, keep the main job within its 10 minutes
+        # object, 10 trials each, keep the checks of 13 objects within about 5 minutes
         "select": {"top": 2},
         # with execution noise every pick is a simulation (~0.3 s CPU on a 30-hull builtin,
         # measured 2026-12-17): 4 random candidates, not 8, keep the three checks at

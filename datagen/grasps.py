@@ -245,8 +245,9 @@ def hand_grasps_for(rec: ObjectRecord, cfg, n: int, rng, *, region_mask=None, mo
         model, None if cloud else rec.volume_vertices, None if cloud else rec.volume_faces, n, rng,
         **mesh_region, region_points=region_points, points=points, normals=normals,
         prior=cfg.prior, max_penetration_mm=cfg.max_penetration_mm,
-        max_object_in_hand_mm=cfg.max_object_in_hand_mm, min_contacts=cfg.min_contacts,
-        betas_scale=cfg.betas_scale, steps=cfg.steps, batch=cfg.batch, rounds=cfg.rounds)
+        max_object_in_hand_mm=cfg.max_object_in_hand_mm, object_in_hand_check=cfg.object_in_hand_check,
+        min_contacts=cfg.min_contacts, betas_scale=cfg.betas_scale, steps=cfg.steps, batch=cfg.batch,
+        rounds=cfg.rounds)
 
 
 def hands_stage(ctx: UnitContext) -> Product:

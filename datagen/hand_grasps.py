@@ -81,6 +81,9 @@ CAPSULE_STRIDE = 3  # ... taken from every this-th object sample
 BETA_CLIP = 2.0  # sampled betas: N(0, I) clipped to +-this (sample_betas)
 PARITY_CELL_FRACTION = 0.5  # object_in_hand's ray buckets: this fraction of a hand triangle
 SAMPLE_SPACING_M = 0.002  # object-in-hand test: one object surface sample per this squared
+DENSE_TOL_M = 0.00025  # the certified object-in-hand check (object_in_hand_check = "dense"):
+# object triangles are split down to this radius; a hand is rejected up to this conservatively
+OBJECT_IN_HAND_CHECKS = ("samples", "dense")
 MAX_OBJECT_SAMPLES = 40_000  # ... and at most this many per object
 INTERIOR_MARGIN = 1.5  # hand_interior_radii: the flat mean hand's bounds times this (betas,
 # pose); an object sample farther than that from its nearest hand vertex is outside the hand
@@ -960,6 +963,75 @@ def object_in_hand(
     return depth, inside_count
 
 
+def object_in_hand_certified(
+    hand_vertices: np.ndarray,
+    hand_faces: np.ndarray,
+    object_vertices: np.ndarray,
+    object_faces: np.ndarray,
+    radii: np.ndarray,
+    limit: float,
+    tol: float = DENSE_TOL_M,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Whether every point of the object's surface lies at most ``limit`` metres inside each
+    closed hand, certified from the mesh itself (no samples to slip between).
+
+    Branch and bound over the object's triangles: the depth inside a hand, ``phi`` (distance to
+    the hand surface inside, minus it outside), is 1-Lipschitz, so no point of a triangle whose
+    vertices lie within ``rho`` of its centroid ``c`` is deeper than ``phi(c) + rho``. A
+    triangle is cleared when that bound is within ``limit``, or when its ball cannot reach the
+    hand's interior (a point inside lies within ``radii[i]`` of its nearest hand vertex ``i``);
+    otherwise it is split in four at its edge midpoints, down to ``rho <= tol``, where a bound
+    still above ``limit`` rejects the hand (conservatively: by at most ``tol``). ``phi(c)`` is
+    exact: containment by ray parity, distance by :func:`_mesh_distance`.
+
+    hand_vertices : (n, V, 3) closed hands (``HandModel.closed_vertices``); hand_faces, radii :
+    as for :func:`object_in_hand`; object_vertices, object_faces : the object's mesh, metres.
+    Returns ``ok`` (n,) bool, certified within ``limit``, and ``deepest`` (n,) metres, the
+    deepest exact depth met (a lower bound of the true one; on a rejection, its witness when it
+    exceeds ``limit``)."""
+    hand_vertices = np.asarray(hand_vertices, np.float64)
+    faces = np.asarray(hand_faces, np.int64)
+    all_tri = np.asarray(object_vertices, np.float64)[np.asarray(object_faces, np.int64)]
+    rmax = float(np.max(radii))
+    n = len(hand_vertices)
+    ok, deepest = np.ones(n, bool), np.zeros(n)
+    for h in range(n):
+        v = hand_vertices[h]
+        vtree = cKDTree(v)
+        parity = None
+        longest = float(np.linalg.norm(v[faces] - v[np.roll(faces, 1, axis=1)], axis=2).max())
+        tri = all_tri
+        while len(tri) and ok[h]:
+            c = tri.mean(axis=1)
+            rho = np.linalg.norm(tri - c[:, None], axis=2).max(axis=1)
+            d_nv, _ = vtree.query(c, distance_upper_bound=rmax + float(rho.max()) + 1e-9)
+            reach = d_nv <= rmax + rho  # (inf where no vertex is that near)
+            tri, c, rho, d_nv = tri[reach], c[reach], rho[reach], d_nv[reach]
+            if not len(tri):
+                break
+            if parity is None:
+                parity = RayParity(v, faces)
+            inside = parity.contains(c)
+            # outside: phi(c) + rho <= rho - dist(c) <= limit whenever rho <= limit, and
+            # dist(c) >= d_nv - longest; only the rest needs an exact distance
+            todo = inside | ((rho > limit) & (d_nv - longest < rho - limit))
+            phi = np.full(len(c), -np.inf)
+            if todo.any():
+                dist = _mesh_distance(c[todo], v, faces, d_nv[todo])
+                phi[todo] = np.where(inside[todo], dist, -dist)
+            if inside.any():
+                deepest[h] = max(deepest[h], float(phi[inside].max()))
+            open_ = (phi + rho > limit) & todo
+            if deepest[h] > limit or (open_ & (rho <= tol)).any():
+                ok[h] = False
+                break
+            tri = tri[open_]
+            m01, m12, m20 = (0.5 * (tri[:, i] + tri[:, (i + 1) % 3]) for i in range(3))
+            tri = np.concatenate([np.stack(t, axis=1) for t in (
+                (tri[:, 0], m01, m20), (m01, tri[:, 1], m12), (m20, m12, tri[:, 2]), (m01, m12, m20))])
+    return ok, deepest
+
+
 def object_in_hand_ref(
     hand_vertices: np.ndarray, hand_faces: np.ndarray, samples: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -1619,6 +1691,7 @@ def synthesize_hand_grasps(
     normals: np.ndarray | None = None,
     max_penetration_mm: float = 5.0,
     max_object_in_hand_mm: float = 5.0,
+    object_in_hand_check: str = "samples",
     min_contacts: int = 3,
     betas_scale: float = 1.0,
     steps: int = 150,
@@ -1649,6 +1722,11 @@ def synthesize_hand_grasps(
     max_penetration_mm, max_object_in_hand_mm, min_contacts : acceptance thresholds (see
         :func:`accepted_mask`): hand vertices inside the object, object surface inside the
         (closed) hand, mm; contact vertices
+    object_in_hand_check : how the object-in-hand depth is bounded: "samples" (the depth of
+        the object's surface samples, ``SAMPLE_SPACING_M`` apart: a thin part between two
+        samples can reach up to about a spacing deeper) or "dense" (hands that pass the
+        samples are accepted only when :func:`object_in_hand_certified` proves from the mesh
+        that no object point lies deeper than the limit; mesh only, a cloud has no faces)
     betas_scale : hand shapes, ``betas = betas_scale * clip(N(0, I), +-2)`` per hand
         (:func:`sample_betas`; 0: every hand the model's mean shape)
     steps, batch, rounds : Adam steps per batch, hands per batch, batches at most
@@ -1670,6 +1748,9 @@ def synthesize_hand_grasps(
         problems.append(f"max_object_in_hand_mm must be >= 0, got {max_object_in_hand_mm}")
     if min_contacts < 0:
         problems.append(f"min_contacts must be >= 0, got {min_contacts}")
+    if object_in_hand_check not in OBJECT_IN_HAND_CHECKS:
+        problems.append(f"object_in_hand_check must be one of {', '.join(OBJECT_IN_HAND_CHECKS)}, "
+                        f"got {object_in_hand_check!r}")
     if not (np.isfinite(betas_scale) and betas_scale >= 0):
         problems.append(f"betas_scale must be a finite number >= 0, got {betas_scale}")
     cloud = points is not None or normals is not None
@@ -1744,6 +1825,7 @@ def synthesize_hand_grasps(
         surface = _Surface(points=points, normals=normals, pitch=sdf.pitch)
     radii = hand_interior_radii(model)
     closed_faces = model.closed_faces.cpu().numpy()
+    dense = object_in_hand_check == "dense" and surface.mesh is not None
     stats["field_s"] += time.perf_counter() - t0
     problem = _Problem(
         model, sdf, region_grid if use_region else None, device, seeds, samples, surface.samples
@@ -1789,6 +1871,14 @@ def synthesize_hand_grasps(
             both = accepted_mask(
                 m, model.n_vertices, max_penetration_mm, min_contacts, max_object_in_hand_mm
             )
+            if dense and both.any():  # certify from the mesh what the samples passed
+                rows = np.flatnonzero(both)
+                certified, depth = object_in_hand_certified(
+                    model.closed_vertices(res["vertices"][rows]), closed_faces,
+                    surface.mesh.vertices, surface.mesh.faces, radii, 1e-3 * max_object_in_hand_mm,
+                )
+                m.object_in_hand_mm[rows] = np.maximum(m.object_in_hand_mm[rows], 1e3 * depth)
+                both[rows] = certified
             reasons["object_in_hand"] += int((ok & ~both).sum())
             ok = both
             meas_s += time.perf_counter() - t2
@@ -1861,6 +1951,7 @@ def synthesize_hand_grasps(
         "prior": bool(prior),
         "max_penetration_mm": float(max_penetration_mm),
         "max_object_in_hand_mm": float(max_object_in_hand_mm),
+        "object_in_hand_check": object_in_hand_check if dense else "samples",
         "object_samples": int(len(surface.samples)),
         "min_contacts": int(min_contacts),
         "betas_scale": float(betas_scale),

@@ -29,6 +29,7 @@ from cograsp.datagen.hand_grasps import (
     hand_point_ids,
     measure_hands,
     object_in_hand,
+    object_in_hand_certified,
     object_in_hand_ref,
     object_samples,
     optimisation_ids,
@@ -305,6 +306,78 @@ def test_a_rod_through_the_palm_passes_one_way_and_fails_two_way(model):
     near = surface.samples[np.linalg.norm(surface.samples[:, :2] - rod_xy, axis=1) < 0.004]
     ref = object_in_hand_ref(hand[None], model.closed_faces.numpy(), near)
     np.testing.assert_allclose(ref[0][0] * 1e3, m.object_in_hand_mm[0], atol=1e-6)
+
+
+def _fine_samples_near(mesh, hand, spacing=3e-4, reach=0.03, seed=0):
+    """Uniform samples, one per ``spacing`` squared, of the faces of ``mesh`` whose centroid
+    lies within ``reach`` of a vertex of ``hand`` (every object point inside the hand lies
+    within the hand's interior radii, under 2.7 cm, of a hand vertex)."""
+    d, _ = cKDTree(hand).query(mesh.triangles_center)
+    near = np.flatnonzero(d < reach)
+    if len(near) == 0:
+        return np.zeros((0, 3))
+    sub = mesh.submesh([near], append=True)
+    return sub.sample(max(100, int(sub.area / spacing**2)), seed=seed)
+
+
+def _fine_depth(hand, faces, radii, mesh, seed=0):
+    """Object-in-hand depth on 0.3 mm random samples near the hand (object_in_hand, tested
+    equal to its winding-number reference): a lower bound of the true depth."""
+    pts = _fine_samples_near(mesh, hand, seed=seed)
+    if len(pts) == 0:
+        return 0.0
+    return float(object_in_hand(hand[None], faces, pts, cKDTree(pts), radii)[0][0])
+
+
+def test_the_certified_check_is_sound_and_catches_what_the_samples_miss(model, builtin_records):
+    """Hands pushed into a mug: at a limit below the depth that 0.3 mm samples find (a lower
+    bound of the truth) every hand is rejected, with a witness deeper than the limit; at that
+    depth plus 1 mm it is accepted, and its deepest exact depth never exceeds the truth's lower
+    bound by more than the samples' gap. The rod through the palm with its surface samples
+    removed: the samples see nothing inside the hand, the certified check finds the rod."""
+    rec = builtin_records["builtin/mug-0"]
+    rng = np.random.default_rng(6)
+    hands = _posed_hands(model, 4, rng)
+    palm = model.faces[model.palm_faces].reshape(-1).numpy()
+    targets = rec.volume.sample(4, seed=7)
+    hands = hands + (targets - hands[:, palm].mean(axis=1))[:, None]
+    faces = model.closed_faces.numpy()
+    radii = hand_interior_radii(model)
+    fine = np.array([_fine_depth(hands[h], faces, radii, rec.volume, seed=h) for h in range(len(hands))])
+    deep = np.flatnonzero(fine > 2e-3)
+    assert len(deep) >= 2, fine
+    for h in deep:
+        ok, witness = object_in_hand_certified(hands[h : h + 1], faces, rec.volume_vertices,
+                                               rec.volume_faces, radii, limit=fine[h] - 5e-4)
+        assert not ok[0] and witness[0] > fine[h] - 5e-4, (h, fine[h], witness)
+        ok, deepest = object_in_hand_certified(hands[h : h + 1], faces, rec.volume_vertices,
+                                               rec.volume_faces, radii, limit=fine[h] + 1e-3)
+        assert ok[0] and fine[h] - 1e-3 <= deepest[0] <= fine[h] + 1e-3, (h, fine[h], deepest)
+    hand, ov, of = _rod_through_the_palm(model)
+    closed = hand[None]
+    boxes = np.flatnonzero(ov[of].mean(axis=1)[:, 2] < hand[:, 2].min())  # the two boxes' faces
+    samples = object_samples(ov, of[boxes], np.random.default_rng(0))
+    miss, _ = object_in_hand(closed, faces, samples, cKDTree(samples), radii)
+    ok, witness = object_in_hand_certified(closed, faces, ov, of, radii, limit=5e-3)
+    assert miss[0] == 0.0 and not ok[0] and witness[0] > 5e-3
+
+
+def test_the_dense_check_accepts_no_hand_holding_the_mug_deeper_than_the_limit(model, builtin_records):
+    """Synthesis with ``object_in_hand_check="dense"``: every accepted hand's object-in-hand
+    depth on 0.3 mm random samples of the mug is within 5 mm; the params
+    say which check ran; an unknown check is refused."""
+    rec = builtin_records["builtin/mug-0"]
+    hands = run(model, rec, seed=3, object_in_hand_check="dense")
+    assert hands.n_accepted == FAST["num"], hands.message
+    assert hands.params["object_in_hand_check"] == "dense"
+    closed = model.closed_vertices(np.asarray(hands.vertices, np.float64))
+    faces, radii = model.closed_faces.numpy(), hand_interior_radii(model)
+    for h in range(len(closed)):
+        assert _fine_depth(closed[h], faces, radii, rec.volume, seed=h) <= 5e-3, h
+        assert hands.object_in_hand_mm[h] <= 5.0
+    assert run(model, rec, seed=3).params["object_in_hand_check"] == "samples"
+    with pytest.raises(ConfigError, match="object_in_hand_check"):
+        run(model, rec, object_in_hand_check="exact")
 
 
 def test_hand_point_ids(model):
