@@ -132,9 +132,9 @@ class HandsConfig:
                                        "catches thin parts passing between hand vertices", low=0.0)
     object_in_hand_check: str = opt("samples", "how that depth is bounded: samples (object surface samples 2 mm "
                                     "apart; a thin rim between two can reach ~1 mm deeper) or dense (hands that "
-                                    "pass are measured again on a 0.5 mm grid of the object faces near them and "
-                                    "accepted only when the grid's depth plus its gap is within the limit: none "
-                                    "holds the object deeper; mesh source only)", choices=("samples", "dense"))
+                                    "pass are accepted only when a branch and bound over the object's triangles "
+                                    "proves no object point deeper than the limit; ~1.4x the synthesis time; "
+                                    "mesh source only)", choices=("samples", "dense"))
     betas_scale: float = opt(1.0, "hand shape variety: betas = scale x N(0, I) clipped to +-2 per hand "
                              "(0: every hand the model's mean shape)", low=0.0, high=10.0)
     min_contacts: int = opt(3, "acceptance: hand vertices within the contact distance of the surface", low=0)
