@@ -238,16 +238,21 @@ def test_interior_radii_bound_the_posed_hands(model):
         assert np.all(dist <= radii[nearest]), (dist / radii[nearest]).max()
 
 
+def _hands_pushed_into(model, rec, n, rng, seed):
+    """``n`` posed, shaped closed hands (:func:`_posed_hands`), each moved so that its palm
+    centre sits on a random point (``seed``) of ``rec``'s surface."""
+    hands = _posed_hands(model, n, rng)
+    palm = model.faces[model.palm_faces].reshape(-1).numpy()
+    targets = rec.volume.sample(n, seed=seed)
+    return hands + (targets - hands[:, palm].mean(axis=1))[:, None]
+
+
 def test_object_in_hand_equals_reference(model, builtin_records):
     """The fast object-in-hand depth (prefilter, batched ray parity, bounded exact distances)
     equals the slow one (winding number, trimesh closest point) on hands pushed into a mug."""
     rec = builtin_records["builtin/mug-0"]
     rng = np.random.default_rng(6)
-    hands = _posed_hands(model, 6, rng)
-    # move each hand so that its palm centre sits on a random point of the mug's surface
-    palm = model.faces[model.palm_faces].reshape(-1).numpy()
-    targets = rec.volume.sample(6, seed=6)
-    hands = hands + (targets - hands[:, palm].mean(axis=1))[:, None]
+    hands = _hands_pushed_into(model, rec, 6, rng, seed=6)
     samples = object_samples(rec.volume_vertices, rec.volume_faces, rng)[::4]  # ref is slow
     faces = model.closed_faces.numpy()
     fast = object_in_hand(hands, faces, samples, cKDTree(samples), hand_interior_radii(model))
@@ -337,10 +342,7 @@ def test_the_certified_check_is_sound_and_catches_what_the_samples_miss(model, b
     removed: the samples see nothing inside the hand, the certified check finds the rod."""
     rec = builtin_records["builtin/mug-0"]
     rng = np.random.default_rng(6)
-    hands = _posed_hands(model, 4, rng)
-    palm = model.faces[model.palm_faces].reshape(-1).numpy()
-    targets = rec.volume.sample(4, seed=7)
-    hands = hands + (targets - hands[:, palm].mean(axis=1))[:, None]
+    hands = _hands_pushed_into(model, rec, 4, rng, seed=7)
     faces = model.closed_faces.numpy()
     radii = hand_interior_radii(model)
     fine = np.array([_fine_depth(hands[h], faces, radii, rec.volume, seed=h) for h in range(len(hands))])
