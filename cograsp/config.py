@@ -247,7 +247,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "select": {"top": 3},
         "check": {"trials": 2, "candidates": 4},
     },
-    # the main job: about 20 minutes on 2 cores (half of it selecting and checking all 13
+    # the main job: about 17 minutes on 2 cores (half of it selecting and checking all 13
     # built-ins with the shipped net)
     "default": {
         "render": {"scenes": 2},
