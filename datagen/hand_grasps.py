@@ -838,8 +838,7 @@ def _hand_interior_radii(model) -> np.ndarray:
     centre = np.linalg.solve(a[ok], rhs[ok][..., None])[..., 0]
     radius = np.linalg.norm(centre - tet[ok][:, 0], axis=1)
     inside = RayParity(v, faces).contains(centre)
-    tri = v[faces]
-    surface = float(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max()) / math.sqrt(3)
+    surface = float(_longest_edges(v[faces]).max()) / math.sqrt(3)
     radii = np.full(len(v), surface)
     np.maximum.at(radii, simplices[ok][inside].reshape(-1), np.repeat(radius[inside], 4))
     return radii * INTERIOR_MARGIN
@@ -858,6 +857,11 @@ def object_samples(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Gener
     return _seed_points(vertices, faces, None, rng, count)[0]
 
 
+def _longest_edges(tri: np.ndarray) -> np.ndarray:
+    """(F,) the longest edge of each triangle of ``tri`` (F, 3, 3), metres."""
+    return np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
+
+
 def _mesh_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
                    upper: np.ndarray) -> np.ndarray:
     """Exact distances (k,) from points (k, 3) to the triangle mesh (vertices (V, 3), faces
@@ -867,7 +871,7 @@ def _mesh_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
     (``L_T`` its longest edge, the triangle's diameter: every point of T lies within ``L_T``
     of each of its corners); only those pairs go to trimesh's exact point-triangle test."""
     tri = vertices[faces]  # (F, 3, 3)
-    longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
+    longest = _longest_edges(tri)
     out = np.empty(len(points))
     for s in range(0, len(points), 256):  # (chunk, F) bounds at a time
         p, up = points[s : s + 256], upper[s : s + 256]
@@ -946,7 +950,7 @@ def object_in_hand(
         sel = inside & (owner == h)
         p, up = pts[sel], vdist[sel]
         v = hand_vertices[h]
-        longest = float(np.linalg.norm(v[faces] - v[np.roll(faces, 1, axis=1)], axis=2).max())
+        longest = float(_longest_edges(v[faces]).max())
         if up.max() - longest > exact_below:
             depth[h] = up.max() - longest
             continue
@@ -999,7 +1003,7 @@ def object_in_hand_certified(
         v = hand_vertices[h]
         vtree = cKDTree(v)
         parity = None
-        longest = float(np.linalg.norm(v[faces] - v[np.roll(faces, 1, axis=1)], axis=2).max())
+        longest = float(_longest_edges(v[faces]).max())
         tri = all_tri
         while len(tri) and ok[h]:
             c = tri.mean(axis=1)
@@ -1864,8 +1868,9 @@ def synthesize_hand_grasps(
             opt_s += t2 - t1
             ok = accepted_mask(m, model.n_vertices, max_penetration_mm, min_contacts)
             # the object inside the hand: measured only for hands that pass everything else
+            closed = model.closed_vertices(res["vertices"])
             m = with_object_in_hand(
-                m, model.closed_vertices(res["vertices"]), closed_faces, radii, surface,
+                m, closed, closed_faces, radii, surface,
                 which=ok, exact_below=1e-3 * max_object_in_hand_mm,
             )
             both = accepted_mask(
@@ -1874,7 +1879,7 @@ def synthesize_hand_grasps(
             if dense and both.any():  # certify from the mesh what the samples passed
                 rows = np.flatnonzero(both)
                 certified, depth = object_in_hand_certified(
-                    model.closed_vertices(res["vertices"][rows]), closed_faces,
+                    closed[rows], closed_faces,
                     surface.mesh.vertices, surface.mesh.faces, radii, 1e-3 * max_object_in_hand_mm,
                 )
                 m.object_in_hand_mm[rows] = np.maximum(m.object_in_hand_mm[rows], 1e3 * depth)

@@ -222,7 +222,7 @@ def test_pipeline_streams_to_rerun_with_the_default_layout(tiny_run, tmp_path):
     tested = next(o for o in folder.units("picks_baseline")
                   if read_file(folder.path(o, "picks_baseline"), "picks_baseline")[0]["failure"].size)
     for kind in ("picks", "picks_baseline", "picks_candidates"):
-        RunFolder(run).path(tested, kind).unlink()
+        folder.path(tested, kind).unlink()
     rrd = tmp_path / "run.rrd"
     res = invoke("--quiet", "pipeline", "--out", str(run), "--rerun", f"save:{rrd}")
     assert res.exit_code == 0, res.output
