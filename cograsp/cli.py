@@ -908,6 +908,36 @@ def evaluate_picks(
         out.print(f"wrote {md}")
 
 
+@evaluate_app.command("scenes")
+@handle_errors
+def evaluate_scenes(
+    run: RunOpt, set_: SetOpt = None, force: ForceOpt = False, executor: ExecutorOpt = None,
+    workers: WorkersOpt = None,
+    completions: Annotated[str | None, typer.Option(
+        "--completions", help="comma-separated completions to infer with: learned, partial, symmetry "
+                              "(default: scene_check.completions, learned,partial)")] = None,
+    views: Annotated[int | None, typer.Option("--views", help="first views of each scene to use (0: all)")] = None,
+) -> None:
+    """Table 2 from a camera: `cograsp infer` on every view of the run's cluttered scenes and
+    every object seen with enough points (depth and instance mask only: no mesh, no annotation),
+    its grasps (CoGrasp's ranking, robot-centric, random) checked on the true object under the
+    run's trials, beside the run's oracle-fed checks of the same objects. Needs rendered scenes
+    (render.scenes > 0) and `cograsp check`. Writes scenes/<id>/scene_picks.h5 and
+    <run>/reports/scenes/table2.md and .json (docs/perception.md)."""
+    from cograsp.labelers.scene_picks import scene_table2
+
+    folder = RunFolder(run)
+    if not folder.units("scene"):
+        raise CograspError(f"{run}: no rendered scene; render some first (`cograsp render --run {run} "
+                           "--set render.scenes=2`)")
+    explicit = {"scene_check": {"completions": completions, "views": views}}
+    _stage_command(["check-scenes"], run, None, None, None, set_, force, executor, workers, False, None, explicit)
+    md, _, _ = scene_table2(RunFolder(run))  # a fresh read of the manifest the stage wrote
+    if not _state["quiet"]:
+        out.print(md.read_text(), highlight=False)
+        out.print(f"wrote {md}")
+
+
 def _checked_test_objects(run: Path, folder: RunFolder) -> list[str] | None:
     """The checked objects that the net of the run's selections never saw (its split's or
     folds' test objects; with the shipped net, every object it was not trained on); None (every

@@ -203,6 +203,16 @@ class CheckConfig:
 
 
 @dataclass(frozen=True)
+class SceneCheckConfig:
+    completions: tuple[str, ...] = opt(
+        ("learned", "partial"), "completions `cograsp evaluate scenes` runs `cograsp infer` with on every scene "
+        "view (learned: the completion net; partial: the view as is; symmetry), one row each")
+    views: int = opt(0, "views of each scene to infer on, the first ones (0: all)", low=0)
+    min_points: int = opt(300, "an object needs this many visible points in a view to be inferred on", low=1)
+    hands: int = opt(4, "predicted hands per inference (cograsp infer --hands)", low=1, high=64)
+
+
+@dataclass(frozen=True)
 class Config:
     run: RunConfig = field(default_factory=RunConfig)
     objects: ObjectsConfig = field(default_factory=ObjectsConfig)
@@ -215,6 +225,7 @@ class Config:
     train: TrainConfig = field(default_factory=TrainConfig)
     select: SelectConfig = field(default_factory=SelectConfig)
     check: CheckConfig = field(default_factory=CheckConfig)
+    scene_check: SceneCheckConfig = field(default_factory=SceneCheckConfig)
 
     def section(self, name: str) -> Any:
         return getattr(self, name)
@@ -352,6 +363,10 @@ def _cross_checks(cfg: Config, problems: list[str]) -> None:
     c = cfg.check
     if len(c.execution_noise) != 2 or min(c.execution_noise, default=0.0) < 0:
         problems.append(f"check.execution_noise: two values >= 0 (metres, radians), got {list(c.execution_noise)}")
+    bad = [m for m in cfg.scene_check.completions if m not in ("learned", "partial", "symmetry")]
+    if bad or not cfg.scene_check.completions:
+        problems.append(f"scene_check.completions: one or more of learned, partial, symmetry, got "
+                        f"{list(cfg.scene_check.completions)}")
     if c.candidates < cfg.select.top:
         problems.append(f"check.candidates ({c.candidates}) is below select.top ({cfg.select.top}): the "
                         "random row of Table 2 draws as many candidates as the selection keeps")

@@ -89,7 +89,7 @@ class RunFolder:
 
     def rel_path(self, unit: str, kind: str) -> str:
         fk = file_kind(kind)
-        folder = "scenes" if kind == "scene" else "objects"
+        folder = "scenes" if fk.unit == "scene" else "objects"
         return f"{folder}/{unit}/{fk.filename}"
 
     def path(self, unit: str, kind: str) -> Path:

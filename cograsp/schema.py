@@ -11,11 +11,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 SCHEMA_MAJOR = 1
-SCHEMA_MINOR = 5  # 1.1: hands.h5 object_in_hand_mm (two-way penetration); 1.2: region.h5;
+SCHEMA_MINOR = 6  # 1.1: hands.h5 object_in_hand_mm (two-way penetration); 1.2: region.h5;
 # 1.3: hands.h5 held (hold test); completion.h5 view, model, model_sha256, normals (completion
 # methods other than oracle); 1.4: inference.h5 (cograsp infer); hands.h5 source, region_points,
 # region_oracle (hands.source); robot.h5 contacts, collision (perception-fed robot grasps);
-# 1.5: inference.h5 robot/pair_scores NaN (and robot/scores) outside the quality gate (not scored)
+# 1.5: inference.h5 robot/pair_scores NaN (and robot/scores) outside the quality gate (not scored);
+# 1.6: scenes/<id>/scene_picks.h5 (cograsp evaluate scenes)
 SCHEMA = f"cograsp/{SCHEMA_MAJOR}.{SCHEMA_MINOR}"
 
 # Root attributes every file carries (DESIGN.md "Data").
@@ -50,6 +51,7 @@ class FileKind:
     doc: str
     datasets: tuple[Dataset, ...]
     attrs: dict[str, str] = field(default_factory=dict)
+    unit: str = "object"  # "object": <run>/objects/<id>/; "scene": <run>/scenes/<id>/
 
 
 OBJECT = FileKind(
@@ -116,6 +118,7 @@ SCENE = FileKind(
     filename="scene.h5",
     stage="render",
     doc="A cluttered scene: objects dropped on a table and settled, rendered from K cameras.",
+    unit="scene",
     datasets=(
         Dataset("cameras/world_from_camera", "f8", ("K", 4, 4), "camera poses, OpenCV convention", "world<-camera"),
         Dataset("cameras/intrinsics", "f8", (3, 3), "pinhole matrix K, pixels"),

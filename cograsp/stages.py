@@ -24,6 +24,7 @@ from cograsp.config import Config
 from cograsp.errors import CograspError
 from cograsp.executors import make_executor
 from cograsp.run import Entry, RunFolder
+from cograsp.schema import file_kind
 from cograsp.seeds import rng_for
 from cograsp.store import provenance, read_file, sha256_file, write_file
 
@@ -90,6 +91,7 @@ STAGE_MODULES = (
     "cograsp.training.stage",
     "cograsp.labelers.picks",  # registers the picks file kind
     "cograsp.labelers.check_stage",
+    "cograsp.labelers.scene_picks",
 )
 
 
@@ -272,7 +274,9 @@ def _run_one(run: RunFolder, stage: Stage, object_ids: list[str], cfg: Config, e
             continue
         inputs, missing = {}, []
         for kind in stage.reads_of(cfg):
-            for m in members if stage.unit == "scene" else (unit,):
+            # a scene stage reads its members' object files and its own scene files
+            owners = members if stage.unit == "scene" and file_kind(kind).unit == "object" else (unit,)
+            for m in owners:
                 rel = run.rel_path(m, kind)
                 sha = run.verified_sha(rel)
                 if sha is None:

@@ -83,7 +83,7 @@ def test_store_roundtrip_and_schema_checks(tmp_path):
     write_file(p, "toy", {"values": np.arange(5.0)}, stage="toy", config_json="{}", seed=1, object_id="o")
     arrays, attrs = read_file(p, "toy")
     np.testing.assert_array_equal(arrays["values"], np.arange(5.0))
-    assert attrs["schema"] == "cograsp/1.5" and attrs["object_id"] == "o"
+    assert attrs["schema"] == "cograsp/1.6" and attrs["object_id"] == "o"
     assert validate_file(p) == []
     assert not list(p.parent.glob("*.tmp-*"))
     with pytest.raises(SchemaError, match="dtype int64"):
@@ -100,7 +100,7 @@ def test_store_refuses_other_major_version_and_truncation(tmp_path):
     write_file(p, "toy", {"values": np.arange(3.0)}, stage="toy", config_json="{}", seed=1, object_id="o")
     with h5py.File(p, "a") as f:
         f.attrs["schema"] = "cograsp/2.0"
-    with pytest.raises(SchemaError, match=r"cograsp/2.0 is not readable by this toolkit \(cograsp/1.5\)"):
+    with pytest.raises(SchemaError, match=r"cograsp/2.0 is not readable by this toolkit \(cograsp/1.6\)"):
         read_file(p)
     q = tmp_path / "trunc.h5"
     write_file(q, "toy", {"values": np.arange(3.0)}, stage="toy", config_json="{}", seed=1, object_id="o")

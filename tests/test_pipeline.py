@@ -664,3 +664,80 @@ def test_infer_round_trips_on_a_rendered_scene(tiny_run, tmp_path):
     assert not (tmp_path / "bad").exists()
     res = invoke("infer", "--out", str(tmp_path / "bad"), "--depth", str(tmp_path / "depth.png"))
     assert res.exit_code == 1 and "missing --intrinsics, --mask" in res.output
+
+
+def test_evaluate_scenes_checks_infer_from_the_camera_against_the_oracle_fed_rows(tiny_run, tmp_path):
+    """`cograsp evaluate scenes`: infer on a cluttered view, its grasps mapped into the true
+    object's frame (the fingers meet the true surface), checked under the very trials of the
+    run's own checks, and reported beside them; a rerun computes nothing."""
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    from cograsp.datagen.gripper import gripper_points, load_gripper
+    from cograsp.labelers.picks import PickResults, same_trials
+    from cograsp.labelers.scene_picks import read_scene_picks
+
+    run = tmp_path / "scenes"
+    shutil.copytree(tiny_run, run)
+    res = invoke("--quiet", "evaluate", "scenes", "--run", str(run), "--views", "1", "--completions",
+                 "learned", "--executor", "serial", "--set", "scene_check.min_points=40")
+    assert res.exit_code == 0, res.output
+    folder = RunFolder(run)
+    assert folder.units("scene_picks") == ["scene-000"]
+    blocks, skipped, frames = read_scene_picks(folder.path("scene-000", "scene_picks"), "scene-000")
+    assert frames and blocks and {b.method for b in blocks} == {"cograsp", "robot-centric", "random"}
+    gripper = load_gripper("robotiq_2f85")
+    for b in blocks:
+        rec = ObjectRecord.from_arrays(*read_file(folder.path(b.object_id, "object"), "object"))
+        own = PickResults.from_arrays(*read_file(folder.path(b.object_id, "picks"), "picks"))
+        assert same_trials(b.results, own)  # the oracle-fed checks' placements and hands
+        surface = trimesh.sample.sample_surface(trimesh.Trimesh(rec.volume_vertices, rec.volume_faces), 20000,
+                                                seed=0)[0]
+        pts = gripper_points(gripper, b.results.poses, b.results.openings, n=256)
+        nearest = cKDTree(surface).query(pts.reshape(-1, 3))[0].reshape(len(pts), -1).min(axis=1)
+        assert np.all(nearest < 0.015), (b.frame, b.method, nearest)  # the grasp is at the true object
+    report = json.loads((run / "reports" / "scenes" / "learned" / "table2.json").read_text())
+    checked = {b.frame for b in blocks}
+    assert set(report["object_ids"]) == checked
+    rows = report["rows"]["overall"]
+    oracle = rows["CoGrasp, oracle-fed (the run's own selection; mesh)"]
+    expect = sum(PickResults.from_arrays(*read_file(folder.path(f.split(" ")[-1], "picks"), "picks")).failure.size
+                 for f in checked)
+    assert oracle["picks"] == expect  # each frame counts its object's own checks once
+    summary = json.loads((run / "reports" / "scenes" / "summary.json").read_text())
+    assert summary["coverage"]["learned"]["checked"] == len(checked)
+    assert summary["overall"]["learned"]["CoGrasp, oracle-fed (the run's own selection; mesh)"]["picks"] == expect
+    before = (run / "manifest.json").read_bytes()
+    res = invoke("--quiet", "evaluate", "scenes", "--run", str(run), "--views", "1", "--completions",
+                 "learned", "--executor", "serial", "--set", "scene_check.min_points=40")
+    assert res.exit_code == 0, res.output
+    assert (run / "manifest.json").read_bytes() == before
+    res = invoke("inspect", str(run))
+    assert res.exit_code == 0, res.output
+
+
+def test_evaluate_scenes_without_scenes_says_how_to_render_them(tmp_path):
+    res = invoke("evaluate", "scenes", "--run", str(tmp_path))
+    assert res.exit_code != 0
+    assert "render.scenes" in res.output
+
+
+def test_check_pose_keeps_the_resting_pose_on_the_same_face_and_lowers_another(tiny_run):
+    from scipy.spatial.transform import Rotation
+
+    from cograsp.labelers.scene_picks import check_pose
+
+    rec = ObjectRecord.from_arrays(*read_file(RunFolder(tiny_run).path("builtin/mug-0", "object"), "object"))
+    rest = rec.world_from_object
+    turned = rest.copy()
+    turned[:3, :3] = Rotation.from_euler("z", 1.0).as_matrix() @ rest[:3, :3]
+    turned[:3, 3] += [0.3, -0.2, 0.0]
+    pose, same = check_pose(rec, rest, turned)
+    assert same and np.array_equal(pose, rest)
+    side = rest.copy()
+    side[:3, :3] = Rotation.from_euler("x", np.pi / 2).as_matrix() @ rest[:3, :3]
+    side[:3, 3] += [0.0, 0.0, 0.05]
+    pose, same = check_pose(rec, rest, side)
+    assert not same and np.allclose(pose[:3, :3], side[:3, :3])
+    z = rec.volume_vertices @ pose[:3, :3].T + pose[:3, 3]
+    assert abs(z[:, 2].min()) < 1e-9

@@ -404,7 +404,7 @@ def test_shards_are_self_contained_and_valid(shard_dir, labelled_run):
         path = shard_dir / s["file"]
         assert validate_file(path) == []
         with h5py.File(path, "r") as f:
-            assert f.attrs["schema"] == "cograsp/1.5" and f.attrs["kind"] == "shard"
+            assert f.attrs["schema"] == "cograsp/1.6" and f.attrs["kind"] == "shard"
             points = f["hands/points"]
             assert points.shape[1:] == (N_HAND_POINTS, 3)
     assert not list(shard_dir.glob("*.tmp-*"))
