@@ -1,6 +1,6 @@
 """Where CoGrasp's Table 2 loses, stage by stage, on a checked run's test objects.
 
-    python benchmarks/diagnose.py --run RUN [--objects a,b] [--json FILE]
+    python benchmarks/diagnose.py --run RUN [--objects a,b] [--rules] [--json FILE]
 
 Reads what `cograsp check` wrote for the K random candidates of each object
 (``picks_candidates.h5``) beside the labels, the hands and the selection, and prints, per test
@@ -17,7 +17,15 @@ object and pooled (test objects of the run's split or folds by default):
 4. **net**: AUROC of the net's aggregated score (selection.h5 ``scores``) for the same two
    outcomes, and of robot-only quality for "stable";
 5. **selection**: the both-rates of the CoGrasp, robot-centric, random and oracle rows
-   (Table 2's numbers), so each stage's loss shows beside the end result.
+   (Table 2's numbers), so each stage's loss shows beside the end result;
+6. **selection rules** on the checked candidates alone (``--rules``): each rule picks P of an
+   object's K checked candidates from what it may know (robot quality, the net's score ĉ of
+   selection.h5, over all m candidates where a rule ranks by percentile) and is scored by
+   their pick outcomes: the quality gate at several shares then ĉ (the select stage's rule at
+   ``select.quality_share``), ĉ times the quality percentile, quality alone, random, and the
+   two oracles. On K random candidates, not all m, so a rule's rate estimates what it would
+   achieve choosing among K; with K near m it is the rule itself. Choose a rule on objects
+   that are not the ones it is then reported on.
 
 AUROC is computed within each object (candidates of different objects are not ranked against
 each other) and averaged over the objects where both classes occur; "n/a" where none does.
@@ -90,6 +98,73 @@ def diagnose(run: Path, objects: list[str] | None = None) -> dict:
     return {"objects": rows, "auroc": pooled, "table2": table2}
 
 
+RULE_SHARES = (0.1, 0.25, 0.5, 1.0)
+
+
+def rule_choices(quality: np.ndarray, scores: np.ndarray, checked: np.ndarray, p: int) -> dict[str, np.ndarray]:
+    """Rows (into ``checked``) of the P candidates each rule keeps among the K checked ones.
+
+    quality, scores : (m,) robot quality and the net's aggregated ĉ of every candidate
+    checked : (K,) candidate rows that were checked, in their seeded random order
+    A gate rule ranks the checked candidates inside the gate (``quality_gate`` over all m) by
+    ĉ, then, if fewer than P are inside, the others by ĉ.
+    """
+    from cograsp.training.select import quality_gate
+
+    q, c = np.asarray(quality, np.float64)[checked], np.asarray(scores, np.float64)[checked]
+    m = len(quality)
+    pct = np.argsort(np.argsort(quality, kind="stable"), kind="stable")[checked] / max(m - 1, 1)
+    out = {}
+    for share in RULE_SHARES:
+        inside = quality_gate(quality, share)[checked]
+        out[f"gate {share:g} -> c_hat"] = np.lexsort((np.arange(len(c)), -c, ~inside))[:p]
+    out["c_hat x quality percentile"] = np.argsort(-(c * pct), kind="stable")[:p]
+    out["quality"] = np.argsort(-q, kind="stable")[:p]
+    out["random (first P)"] = np.arange(min(p, len(checked)))
+    return out
+
+
+def compare_rules(run: Path, objects: list[str]) -> dict:
+    """Pooled *both*, stable and leaves-free rates (95% Wilson) of every rule of
+    :func:`rule_choices` and of the two oracles, over the objects' checked candidates."""
+    from cograsp.labelers.picks import PickResults, held_out_oracle, wilson_interval
+    from cograsp.run import RunFolder
+    from cograsp.store import read_file
+
+    folder = RunFolder(run)
+    picked: dict[str, list] = {}
+    used = []
+    for oid in objects:
+        if not (folder.path(oid, "picks_candidates").is_file() and folder.path(oid, "selection").is_file()):
+            continue
+        arrays, attrs = read_file(folder.path(oid, "picks_candidates"), "picks_candidates")
+        res = PickResults.from_arrays(arrays, {**attrs, "object_id": oid})
+        sel, _ = read_file(folder.path(oid, "selection"), "selection")
+        p = len(sel["indices"])
+        if res.shape[0] == 0 or p == 0:
+            continue
+        robot, _ = read_file(folder.path(oid, "robot"), "robot")
+        idx = np.asarray(arrays["candidate_indices"], np.int64)
+        for name, rows in rule_choices(robot["quality"], sel["scores"], idx, p).items():
+            picked.setdefault(name, []).append(res.subset(rows))
+        best = np.sort(np.argsort(-res.both.mean(axis=1), kind="stable")[:p])
+        picked.setdefault("oracle (same trials)", []).append(res.subset(best))
+        picked.setdefault("oracle, held-out trials", []).append(held_out_oracle(res, p))
+        used.append(oid)
+
+    def rate(flags: np.ndarray) -> dict:
+        k, n = int(flags.sum()), int(flags.size)
+        return {"rate": k / n if n else float("nan"), "ci95": list(wilson_interval(k, n)), "n": n}
+
+    out = {}
+    for name, rs in picked.items():
+        both = np.concatenate([r.both.reshape(-1) for r in rs])
+        free = np.concatenate([r.region_free.reshape(-1) for r in rs])
+        stable = np.concatenate([r.stable_samples() for r in rs])
+        out[name] = {"both": rate(both), "stable": rate(stable), "free": rate(free)}
+    return {"objects": used, "rules": out}
+
+
 def _fmt(x: float) -> str:
     return "n/a" if x != x else f"{x:.3f}"
 
@@ -99,6 +174,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--run", type=Path, required=True)
     ap.add_argument("--objects", default=None, help="comma-separated ids (default: the objects the tables report)")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--rules", action="store_true", help="also compare selection rules on the checked candidates")
     a = ap.parse_args(argv)
     d = diagnose(a.run, a.objects.split(",") if a.objects else None)
     print("| object | checked candidates | stable | leaves free | both | hand contacts on region | selection hands |")
@@ -114,6 +190,19 @@ def main(argv: list[str] | None = None) -> int:
              "net_both": "net score -> both", "quality_stable": "robot quality -> stable"}
     for key, (v, n) in d["auroc"].items():
         print(f"| {names[key]} | {_fmt(v)} | {n} |")
+    if a.rules:
+        d["rules"] = compare_rules(a.run, [r["object_id"] for r in d["objects"]])
+        print()
+        print(f"Selection rules on the checked candidates ({len(d['rules']['objects'])} objects), %:")
+        print()
+        print("| rule | both | stable | leaves free | picks |")
+        print("|---|---|---|---|---|")
+
+        def pct(e: dict) -> str:
+            return f"{100 * e['rate']:.1f} [{100 * e['ci95'][0]:.1f}, {100 * e['ci95'][1]:.1f}]"
+
+        for name, e in d["rules"]["rules"].items():
+            print(f"| {name} | {pct(e['both'])} | {pct(e['stable'])} | {pct(e['free'])} | {e['both']['n']} |")
     if a.json:
         a.json.write_text(json.dumps(d, indent=2, default=float))
     return 0

@@ -1080,7 +1080,33 @@ def summarise_picks(
     return out
 
 
-BOUND_METHODS = ("random", "candidates", "oracle")
+BOUND_METHODS = ("random", "candidates", "oracle", "oracle-held-out")
+
+
+def held_out_oracle(r: PickResults, p: int) -> PickResults:
+    """The oracle without the luck of the trial it is scored on: for every trial ``t``, the P
+    candidates with the highest rate of *both* over the **other** trials (ties: the earlier
+    row), scored at trial ``t`` alone. Row j at trial t is the j-th such candidate, so a row
+    may be a different candidate in different trials: the (P, T) outcome arrays (and joints,
+    base_from_tool0) are gathered per trial; the per-grasp arrays (poses, openings,
+    region_clear, object_from_tool0) are those of each row's choice at trial 0. An honest
+    estimate of what the best P of these K candidates achieve, where :func:`bound_rows`'
+    *oracle* (chosen on the same trials it is scored on) is optimistic. With one trial there
+    is nothing to choose on: the first P rows (the random row)."""
+    k, t = r.shape
+    p = min(int(p), k)
+    if t == 1:
+        return r.subset(np.arange(p))
+    both = r.both.astype(np.float64)
+    others = (both.sum(axis=1, keepdims=True) - both) / (t - 1)  # (K, T): rate without trial t
+    rows = np.argsort(-others, axis=0, kind="stable")[:p]  # (P, T)
+    cols = np.broadcast_to(np.arange(t), rows.shape)
+    per_pick = {d.path for d in PICKS.datasets if d.shape[:2] == ("M", "T")}
+    gathered = {}
+    for name in r._PER_GRASP:
+        a = np.asarray(getattr(r, name))
+        gathered[name] = a[rows, cols] if name in per_pick else a[rows[:, 0]]
+    return replace(r, **gathered)
 
 
 def bound_rows(
@@ -1098,8 +1124,9 @@ def bound_rows(
     with the highest rate of :attr:`PickResults.both` over their trials (ties: the earlier
     row), chosen knowing the outcome it is scored on — an optimistic upper bound on any
     selection of P of these K candidates. Per object, oracle >= random and oracle >=
-    candidates. Returns ({"random" | "candidates" | "oracle": {id: PickResults}}, the ids
-    where no checked candidate passes both in any trial).
+    candidates. *oracle-held-out* (:func:`held_out_oracle`) chooses for each trial on the
+    other trials. Returns ({"random" | "candidates" | "oracle" | "oracle-held-out": {id:
+    PickResults}}, the ids where no checked candidate passes both in any trial).
     """
     problems = [f"{o}: no candidate checks" for o in sorted(sizes) if sizes[o] > 0 and o not in candidates]
     problems += [f"{o}: P = {sizes[o]} exceeds the {candidates[o].shape[0]} checked candidates"
@@ -1117,6 +1144,7 @@ def bound_rows(
         rows["random"][oid] = r.subset(np.arange(p))
         rows["candidates"][oid] = r
         rows["oracle"][oid] = r.subset(np.sort(best))
+        rows["oracle-held-out"][oid] = held_out_oracle(r, p)
         if not r.both.any():
             none_pass.append(oid)
     return rows, none_pass
@@ -1135,6 +1163,7 @@ METHOD_LABELS = {
     "random": "random (P of the candidates)",
     "candidates": "candidates (all K checked; bound)",
     "oracle": "oracle (best P of K, chosen knowing the outcome; upper bound)",
+    "oracle-held-out": "oracle, held-out trials (best P of K by their other trials; upper bound without luck)",
 }
 
 COUNTING = (

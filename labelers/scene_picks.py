@@ -15,9 +15,10 @@ Every check of an object meets the run's trials for it (``check/trials`` seeded 
 the same object yaws and shifts, robot placements and people's hands (the run's ``hands.h5``,
 made on the true mesh) as the oracle-fed checks in ``picks.h5`` / ``picks_baseline.h5``, so
 :func:`scene_table2` compares perception-fed and oracle-fed rows pick by pick. The object is
-checked alone, in its resting pose when the scene left it on that face (up axes within
-:data:`SAME_FACE_DEG`), else in its scene pose lowered onto the table; the clutter only shapes
-what the camera sees and which candidates survive the collision check against it.
+checked alone, in the resting pose nearest its scene pose (:func:`check_pose`); an object
+leaning on a neighbour more than :data:`MAX_TILT_DEG` from any resting pose is listed, not
+checked. The clutter shapes what the camera sees and which candidates survive the collision
+check against it; the pick itself is of the object alone.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ from cograsp.stages import Product, Stage, UnitContext, register
 from cograsp.store import read_file
 
 METHODS = ("cograsp", "robot-centric", "random")
-SAME_FACE_DEG = 10.0  # scene pose and resting pose count as the same face within this tilt
+MAX_TILT_DEG = 20.0  # an object leaning further from its nearest resting pose is not checked alone
 
 BLOCK_TRIAL_ARRAYS = ("object_yaw", "object_offset", "base_distance", "base_azimuth",
                       "hand_index", "world_from_robot")
@@ -69,7 +70,7 @@ def _scene_picks_kind() -> FileKind:
             Dataset("blocks/completion", "i8", ("B",), "index into attr completions"),
             Dataset("blocks/method", "i8", ("B",), "index into attr methods"),
             Dataset("blocks/candidates", "i8", ("B",), "robot candidates the inference sampled"),
-            Dataset("blocks/same_face", "b1", ("B",), "checked in the resting pose (else the scene pose)"),
+            Dataset("blocks/tilt_deg", "f8", ("B",), "rotation from the scene pose to the pose checked, degrees"),
             Dataset("blocks/world_from_object", "f8", ("B", 4, 4), "the object pose checked", "world<-object"),
             *blocks,
         ),
@@ -91,17 +92,31 @@ def _up_in_object(world_from_object: np.ndarray) -> np.ndarray:
     return np.asarray(world_from_object, np.float64)[:3, :3].T @ np.array([0.0, 0.0, 1.0])
 
 
-def check_pose(rec: ObjectRecord, rest: np.ndarray, scene_pose: np.ndarray) -> tuple[np.ndarray, bool]:
-    """The pose to check the object alone in: its resting pose ``rest`` when the scene left it
-    on the same face (up axes within SAME_FACE_DEG; trials turn it about the vertical anyway),
-    else ``scene_pose`` lowered so that its lowest vertex touches the table (z = 0)."""
-    cos = float(np.clip(_up_in_object(rest) @ _up_in_object(scene_pose), -1.0, 1.0))
-    if math.degrees(math.acos(cos)) <= SAME_FACE_DEG:
-        return np.asarray(rest, np.float64), True
-    pose = np.asarray(scene_pose, np.float64).copy()
+def check_pose(rec: ObjectRecord, scene_pose: np.ndarray) -> tuple[np.ndarray, float]:
+    """The pose to check the object alone in, and its tilt from ``scene_pose`` (degrees).
+
+    A drop leaves an object on another face than its most stable one (a can on its side) or
+    leaning on a neighbour (a tilt no resting pose has, which alone would topple). The check
+    uses the object's resting pose (``rec.world_from_object`` or one of ``rec.resting_poses``)
+    whose up axis is nearest the scene pose's, reached from the scene pose by the smallest
+    rotation (so the camera's grasps keep their approach as far as the face allows) and set
+    down on the table (lowest volume vertex at z = 0). The tilt is that rotation's angle:
+    0 for an object left on a resting face."""
+    from scipy.spatial.transform import Rotation
+
+    scene_pose = np.asarray(scene_pose, np.float64)
+    up = _up_in_object(scene_pose)
+    poses = [np.asarray(rec.world_from_object, np.float64), *np.asarray(rec.resting_poses, np.float64)]
+    nearest = max(poses, key=lambda pose: float(_up_in_object(pose) @ up))
+    rest_up_in_world = scene_pose[:3, :3] @ _up_in_object(nearest)
+    turn, _ = Rotation.align_vectors([[0.0, 0.0, 1.0]], [rest_up_in_world])
+    pose = np.eye(4)
+    pose[:3, :3] = turn.as_matrix() @ scene_pose[:3, :3]
+    pose[:3, 3] = scene_pose[:3, 3]
     z = rec.volume_vertices @ pose[:3, :3].T + pose[:3, 3]
     pose[2, 3] -= float(z[:, 2].min())
-    return pose, False
+    tilt = math.degrees(math.acos(float(np.clip(rest_up_in_world[2], -1.0, 1.0))))
+    return pose, tilt
 
 
 def _infer_seed(seed: int, scene: str, view: int, oid: str) -> int:
@@ -136,13 +151,17 @@ def scene_picks_stage(ctx: UnitContext) -> Product:
             continue
         rec, hand_mesh, sel_poses, _ = _pick_inputs(lambda kind, oid=oid: ctx.read(kind, oid), baseline=False)
         p = len(sel_poses)
-        pose, same_face = check_pose(rec, rec.world_from_object, arrays["world_from_object"][k])
+        pose, tilt = check_pose(rec, arrays["world_from_object"][k])
         world_from_true = np.asarray(arrays["world_from_object"][k], np.float64)
         checked_rec = dataclasses.replace(rec, world_from_object=pose)
         for v in views:
             visible = int(arrays["cloud/visible_pixels"][k, v])
             if p == 0:
                 skip(v, "", "the run's selection keeps no grasp of it")
+                continue
+            if tilt > MAX_TILT_DEG:
+                skip(v, "", f"leaning in the scene: its nearest resting pose is {tilt:.0f} deg away (a check "
+                            f"of the object alone needs one within {MAX_TILT_DEG:.0f})")
                 continue
             if visible < sc.min_points:
                 skip(v, "", f"{visible} visible points (fewer than scene_check.min_points = {sc.min_points})")
@@ -181,7 +200,7 @@ def scene_picks_stage(ctx: UnitContext) -> Product:
                     out = results.to_arrays()
                     rows.append({n: out[n] for n in out if n not in BLOCK_TRIAL_ARRAYS})
                     blocks.append({"view": v, "object": k, "completion": ci, "method": mi, "candidates": m,
-                                   "same_face": same_face, "world_from_object": pose,
+                                   "tilt_deg": tilt, "world_from_object": pose,
                                    **{n: out[n] for n in BLOCK_TRIAL_ARRAYS}})
     return Product(_pack(rows, blocks, cfg.check.trials),
                    {"object_ids": json.dumps(ids), "completions": json.dumps(list(sc.completions)),
@@ -205,7 +224,7 @@ def _pack(rows: list[dict[str, np.ndarray]], blocks: list[dict[str, Any]], trial
     out["block"] = np.concatenate([np.full(len(r["failure"]), b, np.int64) for b, r in enumerate(rows)]) \
         if rows else np.zeros(0, np.int64)
     for key, dtype in (("view", np.int64), ("object", np.int64), ("completion", np.int64),
-                       ("method", np.int64), ("candidates", np.int64), ("same_face", bool)):
+                       ("method", np.int64), ("candidates", np.int64), ("tilt_deg", np.float64)):
         out[f"blocks/{key}"] = np.asarray([b[key] for b in blocks], dtype).reshape(len(blocks))
     out["blocks/world_from_object"] = np.asarray([b["world_from_object"] for b in blocks], np.float64).reshape(-1, 4, 4)
     for name in BLOCK_TRIAL_ARRAYS:
@@ -225,7 +244,7 @@ class SceneBlock:
     completion: str
     method: str
     candidates: int
-    same_face: bool
+    tilt_deg: float
     results: Any  # PickResults
 
     @property
@@ -251,7 +270,7 @@ def read_scene_picks(path: Path, scene: str) -> tuple[list[SceneBlock], list[dic
         out.append(SceneBlock(scene, int(arrays["blocks/view"][b]), oid,
                               completions[int(arrays["blocks/completion"][b])],
                               methods[int(arrays["blocks/method"][b])], int(arrays["blocks/candidates"][b]),
-                              bool(arrays["blocks/same_face"][b]), results))
+                              float(arrays["blocks/tilt_deg"][b]), results))
 
     def named(entries: list[dict[str, Any]]) -> list[dict[str, Any]]:
         return [{**e, "object": ids[e["object"]], "scene": scene} for e in entries]
@@ -343,7 +362,7 @@ def scene_table2(run: RunFolder, out_dir: Path | None = None,
         summary = {label: summarise_picks(r, categories) for label, r in results.items()}
         order = [ORACLE_FED["cograsp"], scene_label("cograsp", c), ORACLE_FED["robot-centric"],
                  scene_label("robot-centric", c), scene_label("random", c)]
-        other_face = sorted(f for f in full if not full[f][(c, "cograsp")].same_face)
+        tilted = {f: full[f][(c, "cograsp")].tilt_deg for f in sorted(full) if full[f][(c, "cograsp")].tilt_deg > 1.0}
         by_quality = sorted(frame_of(e) for e in inferred if e["completion"] == c and e["ranked_by"] != "c_hat"
                             and frame_of(e) in full)
         notes = [
@@ -355,9 +374,9 @@ def scene_table2(run: RunFolder, out_dir: Path | None = None,
             "counted once per frame. Camera-fed robot-centric and random rows draw from the candidates "
             "infer sampled on the completed cloud, collision-checked against it, the table and the clutter.",
         ]
-        if other_face:
-            notes.append("Checked in their scene pose (another face than the resting pose): "
-                         + ", ".join(other_face) + ".")
+        if tilted:
+            notes.append("Set on their nearest resting face for the check (tilt from the scene pose): "
+                         + ", ".join(f"{f} ({t:.0f} deg)" for f, t in tilted.items()) + ".")
         if by_quality:
             notes.append("No predicted hand was accepted, so CoGrasp ranked by quality: " + ", ".join(by_quality) + ".")
         write_table2(summary, out_dir / c, order, unchecked=unchecked, objects=sorted(full), notes=notes)

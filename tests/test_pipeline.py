@@ -522,7 +522,7 @@ def test_check_writes_candidates_and_table2_reports_the_named_objects(tiny_run, 
             np.testing.assert_array_equal(arrays[name], selected[name])
         assert json.loads(attrs["params"])["execution_noise"] == [0.002, 0.03]
     data = json.loads((tiny_run / "reports" / "table2.json").read_text())
-    assert data["methods"] == ["cograsp", "robot-centric", "random", "candidates", "oracle"]
+    assert data["methods"] == ["cograsp", "robot-centric", "random", "candidates", "oracle", "oracle-held-out"]
     # the pipeline checks and reports what its selecting net never saw: with the shipped net,
     # every object of the run (the run's own net would report its split's test objects, below)
     test = json.loads((tiny_run / "training" / "split.json").read_text())["test_objects"]
@@ -722,22 +722,26 @@ def test_evaluate_scenes_without_scenes_says_how_to_render_them(tmp_path):
     assert "render.scenes" in res.output
 
 
-def test_check_pose_keeps_the_resting_pose_on_the_same_face_and_lowers_another(tiny_run):
+def test_check_pose_sets_the_object_on_its_nearest_resting_face(tiny_run):
     from scipy.spatial.transform import Rotation
 
     from cograsp.labelers.scene_picks import check_pose
 
     rec = ObjectRecord.from_arrays(*read_file(RunFolder(tiny_run).path("builtin/mug-0", "object"), "object"))
     rest = rec.world_from_object
-    turned = rest.copy()
+
+    def lowest(pose):
+        return (rec.volume_vertices @ pose[:3, :3].T + pose[:3, 3])[:, 2].min()
+
+    turned = rest.copy()  # on its resting face, turned and moved: kept as it is
     turned[:3, :3] = Rotation.from_euler("z", 1.0).as_matrix() @ rest[:3, :3]
     turned[:3, 3] += [0.3, -0.2, 0.0]
-    pose, same = check_pose(rec, rest, turned)
-    assert same and np.array_equal(pose, rest)
-    side = rest.copy()
-    side[:3, :3] = Rotation.from_euler("x", np.pi / 2).as_matrix() @ rest[:3, :3]
-    side[:3, 3] += [0.0, 0.0, 0.05]
-    pose, same = check_pose(rec, rest, side)
-    assert not same and np.allclose(pose[:3, :3], side[:3, :3])
-    z = rec.volume_vertices @ pose[:3, :3].T + pose[:3, 3]
-    assert abs(z[:, 2].min()) < 1e-9
+    pose, tilt = check_pose(rec, turned)
+    assert tilt < 1e-6 and np.allclose(pose, turned, atol=1e-9)
+    leaning = rest.copy()  # tipped 12 deg about x and lifted: set back down on that face
+    leaning[:3, :3] = Rotation.from_euler("x", np.radians(12)).as_matrix() @ rest[:3, :3]
+    leaning[:3, 3] += [0.1, 0.0, 0.05]
+    pose, tilt = check_pose(rec, leaning)
+    assert abs(tilt - 12.0) < 1e-6
+    assert np.allclose(pose[:3, :3].T @ [0, 0, 1], rest[:3, :3].T @ [0, 0, 1], atol=1e-9)
+    assert np.allclose(pose[:2, 3], leaning[:2, 3]) and abs(lowest(pose)) < 1e-9

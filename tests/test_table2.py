@@ -104,14 +104,22 @@ def test_random_candidates_and_oracle_rows(tmp_path):
     assert rows["random"]["a"].both.tolist() == [[True, False], [False, False]]
     assert rows["oracle"]["a"].both.tolist() == [[True, False], [True, True]]
     assert rows["candidates"]["a"] is cand_a
+    # held-out oracle: at trial 0 the other trial's rates are [0, 0, 1, 1] -> rows 2, 3, scored
+    # at trial 0: [1, 0]; at trial 1 the rates are [1, 0, 1, 0] -> rows 0, 2, scored: [0, 1]
+    held = rows["oracle-held-out"]["a"]
+    assert held.both.tolist() == [[True, False], [False, True]]
+    assert held.poses.shape == (2, 4, 4) and held.joints.shape == (2, 2, 6)
+    assert held.both.mean() <= rows["oracle"]["a"].both.mean()
 
     cats = {"a": "tools", "b": "household"}
     md, js, summary = picks.table2({"cograsp": sel, "robot-centric": sel}, cats, tmp_path,
                                    candidates={"a": cand_a, "b": cand_b})
-    overall = {m: summary[m]["overall"]["both"] for m in ("random", "candidates", "oracle", "cograsp")}
+    overall = {m: summary[m]["overall"]["both"] for m in ("random", "candidates", "oracle", "oracle-held-out",
+                                                          "cograsp")}
     close(overall["random"], 1, 8, (0.0224, 0.4709))
     close(overall["candidates"], 4, 16, (0.1018, 0.4950))  # the share of all checked candidates
     close(overall["oracle"], 3, 8, (0.1368, 0.6943))
+    assert overall["oracle-held-out"]["successes"] == 2  # a: 2 of 4 (above); b: none passes
     assert overall["candidates"]["rate"] == np.mean([cand_a.both.mean(), cand_b.both.mean()])
     for name in ("random", "candidates", "cograsp"):
         assert overall["oracle"]["rate"] >= overall[name]["rate"], name
@@ -124,7 +132,7 @@ def test_random_candidates_and_oracle_rows(tmp_path):
     assert "| oracle (best P of K, chosen knowing the outcome; upper bound) | " in text
     assert "| random (P of the candidates) |" in text
     data = json.loads(js.read_text())
-    assert data["methods"] == ["cograsp", "robot-centric", "random", "candidates", "oracle"]
+    assert data["methods"] == ["cograsp", "robot-centric", "random", "candidates", "oracle", "oracle-held-out"]
     assert data["no_passing_candidate"] == {"b": "4 candidates x 2 trials"}
     assert data["rows"]["overall"]["oracle"]["both"]["successes"] == 3
 
