@@ -342,8 +342,8 @@ def scene_table2(run: RunFolder, out_dir: Path | None = None,
         inferred_c = sorted({frame_of(e) for e in inferred if e["completion"] == c})
         unchecked = dict(never)
         unchecked.update({frame_of(e): e["reason"] for e in skipped if e["completion"] == c})
-        coverage[c] = {"frames": len(set(inferred_c) | {frame_of(e) for e in skipped if e["completion"] == c}),
-                       "inferred": len(inferred_c), "checked": len(full), "not_checked": unchecked}
+        coverage[c] = {"frames": len(set(inferred_c) | set(unchecked)), "inferred": len(inferred_c),
+                       "checked": len(full), "not_checked": unchecked}
         if not full:
             continue
         results: dict[str, dict[str, PickResults]] = {}
@@ -386,7 +386,8 @@ def scene_table2(run: RunFolder, out_dir: Path | None = None,
              f"Scenes: {', '.join(chosen)}. One frame is one (scene, view, object); per completion, the "
              "rows cover the frames it inferred a grasp on, beside the run's oracle-fed checks of the same "
              "objects (details and per object: `<completion>/table2.md`).", "",
-             "| completion | frames | inferred | with a grasp, checked |", "|---|---|---|---|"]
+             "| completion | frames | inferred on (net never saw it, enough points, not leaning) | "
+             "with a grasp, checked |", "|---|---|---|---|"]
     lines += [f"| {c} | {v['frames']} | {v['inferred']} | {v['checked']} |" for c, v in coverage.items()]
     lines += ["", "| completion | method | leaves human grabbing portion (%) | stable (%) | both (%) | picks |",
               "|---|---|---|---|---|---|"]
