@@ -911,7 +911,8 @@ def evaluate_picks(
 @evaluate_app.command("scenes")
 @handle_errors
 def evaluate_scenes(
-    run: RunOpt, set_: SetOpt = None, force: ForceOpt = False, executor: ExecutorOpt = None,
+    run: RunOpt, preset: PresetOpt = None, config: ConfigOpt = None, set_: SetOpt = None,
+    force: ForceOpt = False, executor: ExecutorOpt = None,
     workers: WorkersOpt = None,
     completions: Annotated[str | None, typer.Option(
         "--completions", help="comma-separated completions to infer with: learned, partial, symmetry "
@@ -931,7 +932,7 @@ def evaluate_scenes(
         raise CograspError(f"{run}: no rendered scene; render some first (`cograsp render --run {run} "
                            "--set render.scenes=2`)")
     explicit = {"scene_check": {"completions": completions, "views": views}}
-    _stage_command(["check-scenes"], run, None, None, None, set_, force, executor, workers, False, None, explicit)
+    _stage_command(["check-scenes"], run, None, preset, config, set_, force, executor, workers, False, None, explicit)
     md, _, _ = scene_table2(RunFolder(run))  # a fresh read of the manifest the stage wrote
     if not _state["quiet"]:
         out.print(md.read_text(), highlight=False)

@@ -257,6 +257,8 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
                   "sa1_centres": 32, "sa2_centres": 8, "val_fraction": 0.34, "test_fraction": 0.34},
         "select": {"top": 3},
         "check": {"trials": 2, "candidates": 4},
+        # 160 x 120 views see an object with 50-300 points; one view, learned completion only
+        "scene_check": {"min_points": 40, "views": 1, "completions": ("learned",)},
     },
     # the main job: about 17 minutes on 2 cores (half of it selecting and checking all 13
     # built-ins with the shipped net)

@@ -110,12 +110,16 @@ def test_every_tour_command_exits_0(tour):
     assert len(results) == len(tour_commands(README.read_text()))
 
 
+# stage rows whose files the tour writes in another run than runs/ycb
+ROW_RUNS = {"evaluate scenes": "tiny"}  # the tour evaluates the tiny pipeline's scene
+
+
 def test_the_files_the_stage_table_names_exist(tour):
     work, results = tour
     assert all(r.returncode == 0 for _, _, r in results)
-    run = work / "runs" / "ycb"
     missing = []
     for stage, paths in stage_table_paths(README.read_text()).items():
+        run = work / "runs" / ROW_RUNS.get(stage, "ycb")
         for p in paths:
             where = work if p.endswith((".mcap", ".rrd")) else run
             targets = [p.replace("<id>", f"ycb/{o}") for o in TOUR_YCB] if "<id>" in p else [p]
