@@ -127,7 +127,7 @@ def rule_choices(quality: np.ndarray, scores: np.ndarray, checked: np.ndarray, p
 def compare_rules(run: Path, objects: list[str]) -> dict:
     """Pooled *both*, stable and leaves-free rates (95% Wilson) of every rule of
     :func:`rule_choices` and of the two oracles, over the objects' checked candidates."""
-    from cograsp.labelers.picks import PickResults, held_out_oracle, wilson_interval
+    from cograsp.labelers.picks import PickResults, _rate, bound_rows
     from cograsp.run import RunFolder
     from cograsp.store import read_file
 
@@ -147,21 +147,17 @@ def compare_rules(run: Path, objects: list[str]) -> dict:
         idx = np.asarray(arrays["candidate_indices"], np.int64)
         for name, rows in rule_choices(robot["quality"], sel["scores"], idx, p).items():
             picked.setdefault(name, []).append(res.subset(rows))
-        best = np.sort(np.argsort(-res.both.mean(axis=1), kind="stable")[:p])
-        picked.setdefault("oracle (same trials)", []).append(res.subset(best))
-        picked.setdefault("oracle, held-out trials", []).append(held_out_oracle(res, p))
+        bounds, _ = bound_rows({oid: res}, {oid: p})  # Table 2's two oracles, the same code
+        picked.setdefault("oracle (same trials)", []).append(bounds["oracle"][oid])
+        picked.setdefault("oracle, held-out trials", []).append(bounds["oracle-held-out"][oid])
         used.append(oid)
-
-    def rate(flags: np.ndarray) -> dict:
-        k, n = int(flags.sum()), int(flags.size)
-        return {"rate": k / n if n else float("nan"), "ci95": list(wilson_interval(k, n)), "n": n}
 
     out = {}
     for name, rs in picked.items():
         both = np.concatenate([r.both.reshape(-1) for r in rs])
         free = np.concatenate([r.region_free.reshape(-1) for r in rs])
         stable = np.concatenate([r.stable_samples() for r in rs])
-        out[name] = {"both": rate(both), "stable": rate(stable), "free": rate(free)}
+        out[name] = {"both": _rate(both), "stable": _rate(stable), "free": _rate(free)}
     return {"objects": used, "rules": out}
 
 
@@ -197,9 +193,7 @@ def main(argv: list[str] | None = None) -> int:
         print()
         print("| rule | both | stable | leaves free | picks |")
         print("|---|---|---|---|---|")
-
-        def pct(e: dict) -> str:
-            return f"{100 * e['rate']:.1f} [{100 * e['ci95'][0]:.1f}, {100 * e['ci95'][1]:.1f}]"
+        from cograsp.labelers.picks import _pct as pct  # Table 2's "rate [low, high]" cells
 
         for name, e in d["rules"]["rules"].items():
             print(f"| {name} | {pct(e['both'])} | {pct(e['stable'])} | {pct(e['free'])} | {e['both']['n']} |")
