@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from cograsp.errors import DataError
+from cograsp.labelers.picks import TRIAL_ARRAYS
 from cograsp.records import ObjectRecord
 from cograsp.run import RunFolder
 from cograsp.schema import Dataset, FileKind
@@ -44,8 +45,8 @@ from cograsp.store import read_file
 METHODS = ("cograsp", "robot-centric", "random")
 MAX_TILT_DEG = 20.0  # an object leaning further from its nearest resting pose is not checked alone
 
-BLOCK_TRIAL_ARRAYS = ("object_yaw", "object_offset", "base_distance", "base_azimuth",
-                      "hand_index", "world_from_robot")
+# the PickResults arrays that belong to the trials, not the grasps: stored once per block
+BLOCK_TRIAL_ARRAYS = (*TRIAL_ARRAYS, "world_from_robot")
 
 
 def _scene_picks_kind() -> FileKind:
@@ -151,17 +152,16 @@ def scene_picks_stage(ctx: UnitContext) -> Product:
             continue
         rec, hand_mesh, sel_poses, _ = _pick_inputs(lambda kind, oid=oid: ctx.read(kind, oid), baseline=False)
         p = len(sel_poses)
-        pose, tilt = check_pose(rec, arrays["world_from_object"][k])
         world_from_true = np.asarray(arrays["world_from_object"][k], np.float64)
+        pose, tilt = check_pose(rec, world_from_true)
         checked_rec = dataclasses.replace(rec, world_from_object=pose)
+        why = ("the run's selection keeps no grasp of it" if p == 0 else
+               f"leaning in the scene: its nearest resting pose is {tilt:.0f} deg away (a check of the "
+               f"object alone needs one within {MAX_TILT_DEG:.0f})" if tilt > MAX_TILT_DEG else None)
         for v in views:
             visible = int(arrays["cloud/visible_pixels"][k, v])
-            if p == 0:
-                skip(v, "", "the run's selection keeps no grasp of it")
-                continue
-            if tilt > MAX_TILT_DEG:
-                skip(v, "", f"leaning in the scene: its nearest resting pose is {tilt:.0f} deg away (a check "
-                            f"of the object alone needs one within {MAX_TILT_DEG:.0f})")
+            if why is not None:  # the same for every view
+                skip(v, "", why)
                 continue
             if visible < sc.min_points:
                 skip(v, "", f"{visible} visible points (fewer than scene_check.min_points = {sc.min_points})")
