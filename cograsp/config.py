@@ -172,6 +172,10 @@ class TrainConfig:
     max_val_pairs: int = opt(5_000, "validation pairs at most (random subset)", low=1)
     sa1_centres: int = opt(128, "centres of the first set-abstraction level", low=4)
     sa2_centres: int = opt(32, "centres of the second set-abstraction level", low=2)
+    augment: str = opt("none", "each training pair rotated as a whole before the step: none, yaw (about the "
+                               "object frame's z) or rotation (uniform); labels are rotation-invariant, and "
+                               "cograsp infer scores clouds in a table-aligned frame, not the canonical one",
+                       choices=("none", "yaw", "rotation"))
     labels: str = opt("computed", "labels to train on: computed, or annotators' reviewed / majority verdicts",
                       choices=("computed", "reviewed", "majority"))
 

@@ -21,8 +21,12 @@ from cograsp.training.train import (
     auroc,
     auroc_ref,
     classification_metrics,
+    collate_pairs,
     load_checkpoint,
     load_model,
+    pair_rotations,
+    predict_pairs,
+    rotate_pairs,
     train,
 )
 
@@ -114,6 +118,80 @@ def test_same_seed_same_weights_and_resume_continues_the_run(tmp_path):
     assert a.curves_path.read_bytes()[:4] == b"\x89PNG"
     model = load_model(a.last_checkpoint)
     assert not model.training
+
+
+def test_pair_rotations_are_rotations_of_their_mode():
+    rng = np.random.default_rng(0)
+    for mode in ("yaw", "rotation"):
+        r = pair_rotations(rng, 500, mode)
+        assert r.shape == (500, 3, 3)
+        assert np.allclose(r @ r.transpose(0, 2, 1), np.eye(3), atol=1e-12)
+        assert np.allclose(np.linalg.det(r), 1.0)
+    yaw = pair_rotations(rng, 500, "yaw")
+    assert np.allclose(yaw[:, 2], [0, 0, 1]) and np.allclose(yaw[:, :, 2], [0, 0, 1])  # z kept
+    # uniform over SO(3): the image of a fixed axis is uniform on the sphere (mean ~0, and
+    # its z uniform on [-1, 1]: the share above 0.5 is 1/4)
+    z = pair_rotations(np.random.default_rng(1), 20_000, "rotation")[:, :, 2]
+    assert np.abs(z.mean(0)).max() < 0.02 and abs((z[:, 2] > 0.5).mean() - 0.25) < 0.01
+    a = np.random.default_rng(2).uniform(0, 2 * np.pi, 20_000)  # yaw angles uniform
+    got = np.arctan2(pair_rotations(np.random.default_rng(2), 20_000, "yaw")[:, 1, 0],
+                     pair_rotations(np.random.default_rng(2), 20_000, "yaw")[:, 0, 0]) % (2 * np.pi)
+    assert np.allclose(got, a)
+    with pytest.raises(ConfigError, match="spin"):
+        pair_rotations(rng, 1, "spin")
+
+
+def test_rotate_pairs_turns_each_pair_rigidly_and_together():
+    rng = np.random.default_rng(3)
+    clouds = [torch.as_tensor(rng.normal(size=(4, n, 3)), dtype=torch.float32) for n in (5, 6, 7)]
+    rot = pair_rotations(rng, 4, "rotation")
+    out = rotate_pairs(clouds, rot)
+    for b in range(4):  # pair b: every point of its three clouds by the same rotation
+        for x, y in zip(clouds, out, strict=True):
+            assert np.allclose(y[b].numpy(), x[b].numpy() @ rot[b].T, atol=1e-5)
+    # distances between the gripper, hand and object points (what the labels read) are kept
+    d0 = torch.cdist(clouds[0], clouds[1])
+    assert torch.allclose(torch.cdist(out[0], out[1]), d0, atol=1e-5)
+
+
+def test_predict_pairs_turned_scores_each_pair_in_a_random_frame():
+    class Score(torch.nn.Module):  # a frame-free score (centroid distance) and a frame-bound one
+        def __init__(self, frame_free: bool):
+            super().__init__()
+            self.frame_free = frame_free
+
+        def forward(self, g, h, o):
+            if self.frame_free:
+                return (g.mean(1) - h.mean(1)).norm(dim=1)
+            return g.mean(1)[:, 2] * 10
+
+    loader = torch.utils.data.DataLoader(_data(40, 0), batch_size=16, collate_fn=collate_pairs)
+    for frame_free in (True, False):
+        p0, y0 = predict_pairs(Score(frame_free), loader)
+        p1, y1 = predict_pairs(Score(frame_free), loader, turn=np.random.default_rng(0))
+        assert np.array_equal(y0, y1) and len(p0) == 40
+        assert np.allclose(p0, p1, atol=1e-5) == frame_free
+
+
+def test_augmented_training_is_seeded_resumes_and_differs_from_plain(tmp_path):
+    tr, va = _data(48, 0), _data(16, 1)
+    plain = TrainSettings(epochs=2, batch_size=16, net=TINY, **PTS)
+    aug2 = TrainSettings(epochs=2, batch_size=16, net=TINY, augment="rotation", **PTS)
+    aug1 = TrainSettings(epochs=1, batch_size=16, net=TINY, augment="rotation", **PTS)
+    p = train(tr, va, plain, tmp_path / "plain")
+    a = train(tr, va, aug2, tmp_path / "a")
+    b = train(tr, va, aug2, tmp_path / "b")
+    train(tr, va, aug1, tmp_path / "c")
+    c = train(tr, va, aug2, tmp_path / "c", resume=True)
+    wp, wa, wb, wc = (_weights(r.last_checkpoint) for r in (p, a, b, c))
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)  # the same rotations for the same seed
+    assert all(torch.equal(wa[k], wc[k]) for k in wa)  # resume turns the pairs as before
+    assert not all(torch.equal(wa[k], wp[k]) for k in wa)  # the pairs were turned
+    assert load_checkpoint(a.last_checkpoint)["settings"]["augment"] == "rotation"
+    with pytest.raises(ConfigError, match="augment"):  # a plain run cannot resume augmented
+        train(tr, va, aug2, tmp_path / "plain", resume=True)
+    with pytest.raises(ConfigError, match="augment"):
+        TrainSettings(augment="spin")
 
 
 def test_settings_of_a_resumed_run_must_match(tmp_path):

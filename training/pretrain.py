@@ -38,6 +38,9 @@ from cograsp.errors import DataError
 DEFAULT_SEEDS = (1, 2, 3, 4, 5, 6)
 DEFAULT_TRAIN = ("train.epochs=10", "train.max_pairs=20000", "train.max_val_pairs=4000",
                  "train.val_fraction=0.1", "train.test_fraction=0.1")
+# labels made as a robot with a depth camera would make them: the learned completion of one
+# rendered view, robot grasps and hands on that cloud (docs/perception.md)
+PERCEPTION_FED = ("complete.method=learned", "robot.source=complete", "hands.source=complete")
 
 
 def procedural_ids(seeds: tuple[int, ...]) -> list[str]:
@@ -63,6 +66,7 @@ def _cograsp(args: list[str], env: dict[str, str], log: list[dict]) -> None:
 def test_metrics(checkpoint: Path, sources: list[Path], test_objects: list[str], cfg: Any) -> dict:
     """Label metrics (accuracy, precision, recall, F1, AUROC) of ``checkpoint`` on every pair
     of ``test_objects``, overall and per source run."""
+    import numpy as np
     import torch
     from torch.utils.data import DataLoader
 
@@ -85,11 +89,12 @@ def test_metrics(checkpoint: Path, sources: list[Path], test_objects: list[str],
         index = PairIndex.from_sources(srcs, objects=objects)
         ds = PairDataset(index, n_gripper_points=cfg.robot.n_points, n_hand_points=cfg.hands.n_points,
                          n_object_points=cfg.complete.n_points)
+        loader = DataLoader(ds, batch_size=64, shuffle=False, collate_fn=collate_pairs)
         torch.manual_seed(0)
-        probs, labels = predict_pairs(model, DataLoader(ds, batch_size=64, shuffle=False,
-                                                        collate_fn=collate_pairs))
-        m = classification_metrics(probs, labels)
-        out[name] = {**m, "objects": objects}
+        m = classification_metrics(*predict_pairs(model, loader))
+        # the same pairs, each turned by a random rotation: a frame-free net scores them alike
+        turned = classification_metrics(*predict_pairs(model, loader, turn=np.random.default_rng(0)))
+        out[name] = {**m, "turned": turned, "objects": objects}
     return out
 
 
@@ -116,6 +121,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="procedural seeds of every family (comma-separated, from 1)")
     ap.add_argument("--set", dest="sets", action="append", default=[],
                     help=f"train config override, repeatable (defaults: {' '.join(DEFAULT_TRAIN)})")
+    ap.add_argument("--pipeline-set", dest="pipeline_sets", action="append", default=[],
+                    help="config override of the labelling runs, repeatable (e.g. the perception-fed "
+                         f"labels: {' '.join(PERCEPTION_FED)})")
     a = ap.parse_args(argv)
     seeds = tuple(int(s) for s in a.seeds.split(",") if s.strip())
     work = a.work.resolve()
@@ -126,7 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     _cograsp(["--quiet", "objects", "import", "ycb", "--from", str(a.ycb.resolve())], env, log)
     runs = {"ycb": (work / "ycb", "ycb/*"), "procedural": (work / "procedural", ",".join(procedural_ids(seeds)))}
     for run, selector in runs.values():
-        _cograsp(["--quiet", "pipeline", "--out", str(run), "--objects", selector, "--until", "label"], env, log)
+        _cograsp(["--quiet", "pipeline", "--out", str(run), "--objects", selector, "--until", "label",
+                  *(x for s in a.pipeline_sets for x in ("--set", s))], env, log)
     t_data = time.perf_counter() - t0
     sets = [*DEFAULT_TRAIN, *a.sets]
     training = work / "training"
@@ -157,6 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         "pretrained": True,
         "command": "python -m cograsp.training.pretrain " + shlex.join(argv if argv is not None else sys.argv[1:]),
         "train_settings": sets,
+        "pipeline_settings": a.pipeline_sets,
         "parameters": load_model(a.out).n_parameters(),
         "size_bytes": a.out.stat().st_size,
         "train_objects": split["train_objects"], "val_objects": split["val_objects"],

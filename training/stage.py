@@ -33,7 +33,7 @@ def train_settings(cfg: Config):
     return TrainSettings(seed=cfg.run.seed, epochs=t.epochs, batch_size=t.batch_size, lr=t.lr,
                          split=t.split, val_fraction=t.val_fraction, test_fraction=t.test_fraction,
                          n_gripper_points=cfg.robot.n_points, n_hand_points=cfg.hands.n_points,
-                         n_object_points=cfg.complete.n_points, net=net)
+                         n_object_points=cfg.complete.n_points, augment=t.augment, net=net)
 
 
 def _balanced_rows(labels: np.ndarray, limit: int, rng: np.random.Generator) -> np.ndarray:

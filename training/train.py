@@ -32,6 +32,14 @@ split by object, train, checkpoints out (what ``cograsp train`` calls).
   plain values, read back with ``torch.load(path, weights_only=True)``.
 * **Resume**: ``resume=True`` loads ``last.pt`` and continues with epoch ``epoch + 1`` up to
   ``cfg.epochs`` (the settings must equal the checkpoint's except ``epochs``).
+* **Augmentation** (``augment``): each training pair -- its three clouds together -- turned by
+  its own random rotation, uniform about the frame's z (``"yaw"``) or over all rotations
+  (``"rotation"``), before the step; validation pairs are not turned. The labels are functions
+  of the pair's relative geometry (distances and angles between gripper, hand and object), so a
+  rotated pair keeps its label, and the net, normalised for translation and scale only, learns
+  to score a pair in whatever frame it is given: ``cograsp infer`` hands it clouds in a
+  table-aligned frame, not the object's canonical one. Rotations come from
+  ``seed, AUGMENT_STAGE, epoch, rank``, so a resumed run turns the same pairs the same way.
 * **Validation** after each epoch: loss, accuracy, precision, recall, F1 at ``threshold``,
   and AUROC (:func:`auroc`, by ranks); ``out_dir/metrics.json`` and
   ``out_dir/learning_curves.png``.
@@ -72,6 +80,8 @@ CHECKPOINT_FORMAT = "cograsp-pruning/1"
 INPUT_KEYS = ("gripper_points", "hand_points", "object_points")
 SPLIT_STAGE = 0x7E1  # seed salt of the train/validation split
 BALANCE_MODES = ("pos_weight", "sampler", "none")
+AUGMENT_MODES = ("none", "yaw", "rotation")
+AUGMENT_STAGE = 0xA06  # seed salt of the training pairs' random rotations
 SPLIT_MODES = ("object", "pair")
 
 
@@ -106,6 +116,8 @@ class TrainSettings:
     n_gripper_points: int = _f(256, "points of PC^g per pair (train_from_sources)", low=1)
     n_hand_points: int = _f(256, "points of PC^h per pair (train_from_sources)", low=1)
     n_object_points: int = _f(1024, "points of PC^c per pair (train_from_sources)", low=1)
+    augment: str = _f("none", "each training pair rotated as a whole: none, yaw (about the frame's z) or "
+                      "rotation (uniform over all rotations); the labels do not change", choices=AUGMENT_MODES)
     net: NetSettings = field(default_factory=NetSettings, metadata={"help": "network sizes"})
 
     def __post_init__(self):
@@ -431,15 +443,21 @@ def _same_run(a: TrainSettings, b: TrainSettings) -> list[str]:
 # ---------------------------------------------------------------------------------------------
 # Training
 # ---------------------------------------------------------------------------------------------
-def predict_pairs(model: torch.nn.Module, loader, dev: torch.device | str = "cpu"
+def predict_pairs(model: torch.nn.Module, loader, dev: torch.device | str = "cpu",
+                  turn: np.random.Generator | None = None, mode: str = "rotation"
                   ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """Probabilities and labels (n,) of every pair a loader of :func:`collate_pairs` batches
-    yields, in order (the model in eval mode, no gradients)."""
+    yields, in order (the model in eval mode, no gradients). With ``turn``, each pair is first
+    turned by its own random rotation of ``mode`` (:func:`pair_rotations`): how the net scores
+    pairs in frames other than the one they were labelled in."""
     probs, labels = [], []
     model.eval()
     with torch.no_grad():
         for batch in loader:
-            z = model(*(batch[k].to(dev) for k in INPUT_KEYS))
+            inputs = [batch[k].to(dev) for k in INPUT_KEYS]
+            if turn is not None:
+                inputs = rotate_pairs(inputs, pair_rotations(turn, len(inputs[0]), mode))
+            z = model(*inputs)
             probs.append(torch.sigmoid(z).cpu().numpy())
             labels.append(batch["label"].numpy())
     p = np.concatenate(probs) if probs else np.zeros(0)
@@ -557,12 +575,15 @@ def train(
             sampler.set_epoch(epoch)
             net.train()
             losses = []
+            turn = np.random.default_rng([cfg.seed, AUGMENT_STAGE, epoch, dd.rank])
             for batch in loader:
                 if stop():
                     done = len(history)
                     raise TrainingInterrupted(out_dir, done, last_path if done else None)
                 inputs = [batch[k].to(dev) for k in INPUT_KEYS]
                 y = batch["label"].to(dev)
+                if cfg.augment != "none":
+                    inputs = rotate_pairs(inputs, pair_rotations(turn, len(y), cfg.augment))
                 loss = loss_fn(net(*inputs), y)
                 optim.zero_grad(set_to_none=True)
                 loss.backward()
@@ -803,6 +824,26 @@ class SyntheticPairs(Dataset):
 
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def pair_rotations(rng: np.random.Generator, n: int, mode: str) -> np.ndarray:
+    """(n, 3, 3) rotations of the ``augment`` mode: uniform about z (``"yaw"``) or uniform
+    over SO(3) (``"rotation"``, from unit quaternions of normal samples)."""
+    if mode == "yaw":
+        a = rng.uniform(0.0, 2.0 * math.pi, n)
+        c, s, z, o = np.cos(a), np.sin(a), np.zeros(n), np.ones(n)
+        return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1),
+                         np.stack([z, z, o], -1)], 1)  # fmt: skip
+    if mode == "rotation":
+        return _random_rotations(rng, n)
+    raise ConfigError(f"augment: {mode!r} is not one of {', '.join(AUGMENT_MODES[1:])}")
+
+
+def rotate_pairs(clouds: Sequence[torch.Tensor], rot: np.ndarray) -> list[torch.Tensor]:
+    """Each pair's clouds (B, P, 3) turned by its rotation ``rot`` (B, 3, 3) about the frame's
+    origin (the net normalises translation, so about its object centre alike)."""
+    r = torch.as_tensor(rot, dtype=clouds[0].dtype, device=clouds[0].device)
+    return [torch.einsum("bij,bpj->bpi", r, x) for x in clouds]
 
 
 def _random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
