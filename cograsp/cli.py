@@ -918,6 +918,9 @@ def evaluate_scenes(
         "--completions", help="comma-separated completions to infer with: learned, partial, symmetry "
                               "(default: scene_check.completions, learned,partial)")] = None,
     views: Annotated[int | None, typer.Option("--views", help="first views of each scene to use (0: all)")] = None,
+    scenes: Annotated[str | None, typer.Option(
+        "--scenes", help="comma-separated scene ids to evaluate and report, e.g. scene-008,scene-009 "
+                         "(default: scene_check.scenes, empty: every rendered scene)")] = None,
 ) -> None:
     """Table 2 from a camera: `cograsp infer` on every view of the run's cluttered scenes and
     every object seen with enough points (depth and instance mask only: no mesh, no annotation),
@@ -931,9 +934,12 @@ def evaluate_scenes(
     if not folder.units("scene"):
         raise CograspError(f"{run}: no rendered scene; render some first (`cograsp render --run {run} "
                            "--set render.scenes=2`)")
-    explicit = {"scene_check": {"completions": completions, "views": views}}
+    chosen = tuple(x.strip() for x in scenes.split(",") if x.strip()) if scenes is not None else None
+    explicit = {"scene_check": {"completions": completions, "views": views, "scenes": chosen}}
     _stage_command(["check-scenes"], run, None, preset, config, set_, force, executor, workers, False, None, explicit)
-    md, _, _ = scene_table2(RunFolder(run))  # a fresh read of the manifest the stage wrote
+    cfg = RunFolder(run).load_config()
+    # a fresh read of the manifest the stage wrote; the scenes it was asked for, else all
+    md, _, _ = scene_table2(RunFolder(run), scenes=list(cfg.scene_check.scenes) or None)
     if not _state["quiet"]:
         out.print(md.read_text(), highlight=False)
         out.print(f"wrote {md}")

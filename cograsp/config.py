@@ -212,8 +212,13 @@ class SceneCheckConfig:
         ("learned", "partial"), "completions `cograsp evaluate scenes` runs `cograsp infer` with on every scene "
         "view (learned: the completion net; partial: the view as is; symmetry), one row each")
     views: int = opt(0, "views of each scene to infer on, the first ones (0: all)", low=0)
+    scenes: tuple[str, ...] = opt((), "scene ids to evaluate, e.g. [\"scene-008\"] (empty: every rendered scene); "
+                                      "a second set of scenes checks a choice made on the first")
     min_points: int = opt(300, "an object needs this many visible points in a view to be inferred on", low=1)
     hands: int = opt(4, "predicted hands per inference (cograsp infer --hands)", low=1, high=64)
+    checkpoint: str = opt("", "pruning net that ranks the camera-fed grasps (cograsp infer --checkpoint): empty "
+                              "for the run's select.checkpoint, so the camera-fed and oracle-fed rows use one net; "
+                              "a .pt, folds.json or run folder to try another net from the camera")
 
 
 @dataclass(frozen=True)

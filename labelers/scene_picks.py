@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from cograsp.errors import DataError
+from cograsp.errors import ConfigError, DataError
 from cograsp.labelers.picks import TRIAL_ARRAYS
 from cograsp.records import ObjectRecord
 from cograsp.run import RunFolder
@@ -137,8 +137,12 @@ def scene_picks_stage(ctx: UnitContext) -> Product:
     ids = json.loads(attrs["object_ids"])
     n_views = len(arrays["depth"])
     views = range(n_views if sc.views == 0 else min(sc.views, n_views))
-    net = resolve_checkpoint(cfg.select.checkpoint)
-    unseen = set(report_objects(net, list(ids))) if net.suffix != ".json" else set(ids)
+    net = resolve_checkpoint(cfg.select.checkpoint)  # the run's selections (oracle-fed rows)
+    camera_net = resolve_checkpoint(sc.checkpoint) if sc.checkpoint else net  # infer's ranking
+    unseen = set(ids)
+    for n in {net, camera_net}:
+        if n.suffix != ".json":
+            unseen &= set(report_objects(n, list(ids)))
     rows: list[dict[str, np.ndarray]] = []
     blocks: list[dict[str, Any]] = []
     frames, skipped, params = [], [], {}
@@ -148,7 +152,7 @@ def scene_picks_stage(ctx: UnitContext) -> Product:
 
         if oid not in unseen:
             for v in views:
-                skip(v, "", "the selecting pruning net trained on it or chose its checkpoint with it")
+                skip(v, "", "the selecting or the camera-fed pruning net trained on it or chose its checkpoint with it")
             continue
         rec, hand_mesh, sel_poses, _ = _pick_inputs(lambda kind, oid=oid: ctx.read(kind, oid), baseline=False)
         p = len(sel_poses)
@@ -170,7 +174,7 @@ def scene_picks_stage(ctx: UnitContext) -> Product:
             for ci, completion in enumerate(sc.completions):
                 run_cfg = dataclasses.replace(cfg, complete=dataclasses.replace(cfg.complete, method=completion))
                 try:
-                    res = infer_frame(frame, checkpoint=checkpoint_for(net, oid), cfg=run_cfg,
+                    res = infer_frame(frame, checkpoint=checkpoint_for(camera_net, oid), cfg=run_cfg,
                                       n_hands=sc.hands, seed=_infer_seed(cfg.run.seed, ctx.unit, v, oid))
                 except DataError as exc:
                     skip(v, completion, f"infer: {exc}")
@@ -382,10 +386,14 @@ def scene_table2(run: RunFolder, out_dir: Path | None = None,
         write_table2(summary, out_dir / c, order, unchecked=unchecked, objects=sorted(full), notes=notes)
         summaries[c] = summary
 
+    camera_nets = sorted({str(e.get("checkpoint", "")) for e in inferred})
     lines = ["# Table 2 from a camera: cograsp infer on the run's cluttered scenes", "",
              f"Scenes: {', '.join(chosen)}. One frame is one (scene, view, object); per completion, the "
              "rows cover the frames it inferred a grasp on, beside the run's oracle-fed checks of the same "
              "objects (details and per object: `<completion>/table2.md`).", "",
+             "Camera-fed rows ranked by the pruning net " + ", ".join(f"`{n}`" for n in camera_nets)
+             + " (`scene_check.checkpoint`, else the run's `select.checkpoint`); oracle-fed rows: the run's "
+             "own selections.", "",
              "| completion | frames | inferred on (net never saw it, enough points, not leaning) | "
              "with a grasp, checked |", "|---|---|---|---|"]
     lines += [f"| {c} | {v['frames']} | {v['inferred']} | {v['checked']} |" for c, v in coverage.items()]
@@ -398,7 +406,7 @@ def scene_table2(run: RunFolder, out_dir: Path | None = None,
                          f"{_pct(o['both'])} | {o['picks']} |")
     md, js = out_dir / "summary.md", out_dir / "summary.json"
     md.write_text("\n".join(lines) + "\n")
-    doc = {"scenes": chosen, "coverage": coverage,
+    doc = {"scenes": chosen, "camera_nets": camera_nets, "coverage": coverage,
            "overall": {c: {label: e["overall"] for label, e in s.items()} for c, s in summaries.items()}}
     js.write_text(json.dumps(doc, indent=2, default=float) + "\n")
     if not summaries:
@@ -409,16 +417,34 @@ def scene_table2(run: RunFolder, out_dir: Path | None = None,
 def scene_fingerprint(cfg) -> str:
     """The nets the inference loads: the pruning net, the completion net, the region predictor."""
     from cograsp.stages import model_fingerprint
-    from cograsp.training.stage import select_fingerprint
+    from cograsp.training.stage import PRETRAINED, resolve_checkpoint, select_fingerprint
 
-    return json.dumps([select_fingerprint(cfg), model_fingerprint(cfg.complete.model, "completion_net.pt"),
-                       model_fingerprint(cfg.region.model, "region_net.pt")])
+    nets = [select_fingerprint(cfg), model_fingerprint(cfg.complete.model, "completion_net.pt"),
+            model_fingerprint(cfg.region.model, "region_net.pt")]
+    if cfg.scene_check.checkpoint:  # only then, so runs that do not set it keep their hash
+        nets.append(model_fingerprint(str(resolve_checkpoint(cfg.scene_check.checkpoint)), PRETRAINED))
+    return json.dumps(nets)
+
+
+def plan_checked_scenes(cfg, object_ids: list[str]) -> dict[str, list[str]]:
+    """The rendered scenes (:func:`~cograsp.datagen.views.plan_scenes`), only those named in
+    ``scene_check.scenes`` when it names any (an unknown id is an error)."""
+    from cograsp.datagen.views import plan_scenes
+
+    scenes = plan_scenes(cfg, object_ids)
+    chosen = cfg.scene_check.scenes
+    unknown = [s for s in chosen if s not in scenes]
+    if unknown:
+        raise ConfigError(f"scene_check.scenes: {', '.join(unknown)} not among the run's scenes "
+                          f"({', '.join(scenes) or 'none'}; render more with render.scenes)")
+    return {k: v for k, v in scenes.items() if not chosen or k in chosen}
 
 
 register(Stage(name="check-scenes", kind="scene_picks",
                sections=("complete", "region", "robot", "hands", "select", "check", "scene_check"),
                reads=("scene", "object", "robot", "hands", "selection"),
                compute="cograsp.labelers.scene_picks:scene_picks_stage", unit="scene",
-               plan="cograsp.datagen.views:plan_scenes", fingerprint="cograsp.labelers.scene_picks:scene_fingerprint",
+               plan="cograsp.labelers.scene_picks:plan_checked_scenes",
+               fingerprint="cograsp.labelers.scene_picks:scene_fingerprint",
                help="cograsp infer on every view of the cluttered scenes, its grasps checked on the true object"))
 

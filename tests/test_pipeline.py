@@ -712,6 +712,29 @@ def test_evaluate_scenes_checks_infer_from_the_camera_against_the_oracle_fed_row
                  "learned", "--executor", "serial", "--set", "scene_check.min_points=40")
     assert res.exit_code == 0, res.output
     assert (run / "manifest.json").read_bytes() == before
+    assert summary["camera_nets"] == sorted({f["checkpoint"] for f in frames})
+    # another net from the camera (scene_check.checkpoint; here the run's own): infer ranks with
+    # it, the oracle-fed rows stay the run's, and an object either net saw is not reported
+    from cograsp.training.stage import report_objects, resolve_checkpoint
+
+    own = resolve_checkpoint(run)
+    res = invoke("--quiet", "evaluate", "scenes", "--run", str(run), "--views", "1", "--completions",
+                 "learned", "--executor", "serial", "--set", "scene_check.min_points=40",
+                 "--set", f"scene_check.checkpoint={run}")
+    assert res.exit_code == 0 or "no frame" in res.output, res.output
+    assert (run / "manifest.json").read_bytes() != before  # recomputed for the other net
+    blocks2, skipped2, frames2 = read_scene_picks(folder.path("scene-000", "scene_picks"), "scene-000")
+    assert {f["checkpoint"] for f in frames2} <= {str(own)}
+    scene_ids = json.loads(read_file(folder.path("scene-000", "scene"), "scene")[1]["object_ids"])
+    seen_by_own = set(scene_ids) - set(report_objects(own, scene_ids))
+    assert seen_by_own  # the run's own net trained on part of the tiny set
+    assert {b.object_id for b in blocks2}.isdisjoint(seen_by_own)
+    reasons = {e["object"]: e["reason"] for e in skipped2 if e["object"] in seen_by_own}
+    assert set(reasons) == seen_by_own
+    assert all("camera-fed pruning net trained on it" in r for r in reasons.values())
+    # a second set of scenes is named by id; an id the run never rendered is an error
+    res = invoke("--quiet", "evaluate", "scenes", "--run", str(run), "--scenes", "scene-000,scene-009")
+    assert res.exit_code == 1 and "scene-009 not among the run's scenes (scene-000" in res.output, res.output
     res = invoke("inspect", str(run))
     assert res.exit_code == 0, res.output
 
