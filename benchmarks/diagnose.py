@@ -1,6 +1,7 @@
 """Where CoGrasp's Table 2 loses, stage by stage, on a checked run's test objects.
 
     python benchmarks/diagnose.py --run RUN [--objects a,b] [--rules] [--json FILE]
+    python benchmarks/diagnose.py --run RUN --camera [--nets shipped,other.pt] [--json FILE]
 
 Reads what `cograsp check` wrote for the K random candidates of each object
 (``picks_candidates.h5``) beside the labels, the hands and the selection, and prints, per test
@@ -26,6 +27,19 @@ object and pooled (test objects of the run's split or folds by default):
    two oracles. On K random candidates, not all m, so a rule's rate estimates what it would
    achieve choosing among K; with K near m it is the rule itself. Choose a rule on objects
    that are not the ones it is then reported on.
+
+``--camera`` asks the same of the camera-fed picks of ``cograsp evaluate scenes`` instead: for
+every checked frame of ``reports/scenes/<completion>/table2.json`` it reruns ``infer`` with the
+seed ``evaluate scenes`` used (so the same clouds, hands and candidates), maps them into the true
+object's frame, and prints per object: the region predictor (AUROC of its probability on the
+completed cloud against "within 1 cm of the true region"; the share of the points that steered
+the hands lying on the true region), the predicted hands (share of their contact vertices, within
+5 mm of the completed cloud, within 1 cm of the true region), the candidates (share whose
+gripper keeps 1 cm off the true region, ``region_clear``: of all, of the quality-gated ones the
+net ranks, and of the P = 2 that each ``--nets`` net ranks first), and beside them the camera
+CoGrasp picks' stability and the *both* rates oracle-fed → camera from the table::
+
+    python benchmarks/diagnose.py --run RUN --camera [--nets shipped,other.pt]
 
 AUROC is computed within each object (candidates of different objects are not ranked against
 each other) and averaged over the objects where both classes occur; "n/a" where none does.
@@ -161,8 +175,95 @@ def compare_rules(run: Path, objects: list[str]) -> dict:
     return {"objects": used, "rules": out}
 
 
+def camera_stages(run: Path, nets: list[str], completion: str = "learned") -> dict:
+    """Per checked camera frame of ``evaluate scenes``: region, hands and candidates against the
+    true region (see the module docstring); ``nets``: pruning nets ("shipped" or a path)."""
+    import dataclasses
+
+    from scipy.spatial import cKDTree
+
+    from cograsp.errors import DataError
+    from cograsp.infer import infer_frame, scene_frame
+    from cograsp.labelers.picks import region_clear, region_samples
+    from cograsp.labelers.scene_picks import _infer_seed
+    from cograsp.records import ObjectRecord
+    from cograsp.run import RunFolder
+    from cograsp.store import read_file
+    from cograsp.training.stage import resolve_checkpoint
+    from cograsp.training.train import auroc
+
+    folder = RunFolder(run)
+    table = folder.reports / "scenes" / completion / "table2.json"
+    if not table.is_file():
+        raise DataError(f"{table}: missing; run `cograsp evaluate scenes --run {run}` first")
+    t2 = json.loads(table.read_text())
+    cfg = folder.load_config()
+    cfg = dataclasses.replace(cfg, complete=dataclasses.replace(cfg.complete, method=completion))
+    paths = [resolve_checkpoint("" if n == "shipped" else n) for n in nets]
+    rows = []
+    for frame in t2["object_ids"]:
+        sid, _, view, oid = frame.split(" ")
+        arrays, attrs = read_file(folder.path(sid, "scene"), "scene")
+        k = json.loads(attrs["object_ids"]).index(oid)
+        rec = ObjectRecord.from_arrays(*read_file(folder.path(oid, "object"), "object"))
+        true_from_world = np.linalg.inv(np.asarray(arrays["world_from_object"][k], np.float64))
+        region = region_samples(rec)
+        tree = cKDTree(region) if len(region) else None
+        row: dict = {"frame": frame, "object_id": oid, "has_region": tree is not None}
+        for i, (name, path) in enumerate(zip(nets, paths, strict=True)):
+            res = infer_frame(scene_frame(folder.path(sid, "scene"), int(view), k + 1), checkpoint=path,
+                              cfg=cfg, n_hands=cfg.scene_check.hands,
+                              seed=_infer_seed(cfg.run.seed, sid, int(view), oid))
+            t = true_from_world @ res.base_from_object  # true object <- inference frame
+            clear = region_clear(rec, true_from_world @ res.poses("base"), np.asarray(res.robot.openings))
+            ranked = np.asarray(res.ranking, np.int64)
+            row[f"top2_clear/{name}"] = float(clear[ranked[:2]].mean()) if len(ranked) else None
+            if i:
+                continue  # the clouds, region, hands and candidates do not depend on the net
+            row["candidates"] = len(clear)
+            row["clear_all"] = float(clear.mean()) if len(clear) else None
+            row["clear_gated"] = float(clear[ranked].mean()) if len(ranked) else None
+            if tree is None:
+                continue
+            pts = res.points @ t[:3, :3].T + t[:3, 3]
+            on = tree.query(pts)[0] < 0.01
+            row["region_auroc"] = float(auroc(res.region_prob, on)) if 0 < on.sum() < len(on) else None
+            row["steering_on_true"] = float(on[res.region].mean()) if res.region.any() else None
+            hv = np.asarray(res.hands.vertices, np.float64).reshape(-1, 3) @ t[:3, :3].T + t[:3, 3]
+            touching = cKDTree(pts).query(hv)[0] < 0.005 if len(hv) else np.zeros(0, bool)
+            row["hand_contacts_on_true"] = (float((tree.query(hv[touching])[0] < 0.01).mean())
+                                            if touching.any() else None)
+        rows.append(row)
+    cam = next(m for m in t2["methods"] if m.startswith("CoGrasp, from the camera"))
+    orc = next(m for m in t2["methods"] if m.startswith("CoGrasp, oracle-fed"))
+
+    def rate(frames: list[str], method: str, key: str) -> float:
+        cells = [t2["objects"][f][method][key] for f in frames]
+        return sum(c["successes"] for c in cells) / max(sum(c["n"] for c in cells), 1)
+
+    def mean(vals: list) -> float:
+        vals = [v for v in vals if v is not None]
+        return float(np.mean(vals)) if vals else float("nan")
+
+    keys = ["region_auroc", "steering_on_true", "hand_contacts_on_true", "clear_all", "clear_gated",
+            *(f"top2_clear/{n}" for n in nets)]
+    objects = {}
+    for oid in sorted({r["object_id"] for r in rows}) + ["all"]:
+        sel = [r for r in rows if oid in ("all", r["object_id"])]
+        frames = [r["frame"] for r in sel]
+        objects[oid] = {"frames": len(sel), **{k: mean([r.get(k) for r in sel]) for k in keys},
+                        "camera_stable": rate(frames, cam, "stable"),
+                        "both_oracle_fed": rate(frames, orc, "both"), "both_camera": rate(frames, cam, "both")}
+    return {"run": str(run), "completion": completion, "nets": [str(p) for p in paths], "frames": rows,
+            "objects": objects}
+
+
 def _fmt(x: float) -> str:
     return "n/a" if x != x else f"{x:.3f}"
+
+
+def _fmt2(x: float) -> str:
+    return "—" if x != x else f"{x:.2f}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -171,7 +272,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--objects", default=None, help="comma-separated ids (default: the objects the tables report)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--rules", action="store_true", help="also compare selection rules on the checked candidates")
+    ap.add_argument("--camera", action="store_true",
+                    help="instead: the camera-fed picks of `cograsp evaluate scenes`, stage by stage")
+    ap.add_argument("--nets", default="shipped",
+                    help="--camera: comma-separated pruning nets whose top 2 to score (shipped or a .pt)")
     a = ap.parse_args(argv)
+    if a.camera:
+        nets = [n.strip() for n in a.nets.split(",") if n.strip()]
+        d = camera_stages(a.run, nets)
+        print("| object (frames) | region AUROC | steering points on the true region | hand contacts on the "
+              "true region | candidates clear of it | gated clear | top 2 clear (" + " / ".join(nets)
+              + ") | camera CoGrasp stable | both: oracle-fed → camera |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for oid, e in d["objects"].items():
+            name = oid.split("/")[-1] if oid != "all" else "**all**"
+            top = " / ".join(_fmt2(e[f"top2_clear/{n}"]) for n in nets)
+            print(f"| {name} ({e['frames']}) | {_fmt2(e['region_auroc'])} | {_fmt2(e['steering_on_true'])} | "
+                  f"{_fmt2(e['hand_contacts_on_true'])} | {_fmt2(e['clear_all'])} | {_fmt2(e['clear_gated'])} | "
+                  f"{top} | {100 * e['camera_stable']:.0f} % | {100 * e['both_oracle_fed']:.0f} → "
+                  f"{100 * e['both_camera']:.0f} % |")
+        if a.json:
+            a.json.write_text(json.dumps(d, indent=2, default=float))
+        return 0
     d = diagnose(a.run, a.objects.split(",") if a.objects else None)
     print("| object | checked candidates | stable | leaves free | both | hand contacts on region | selection hands |")
     print("|---|---|---|---|---|---|---|")

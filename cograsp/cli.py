@@ -936,8 +936,13 @@ def evaluate_scenes(
                            "--set render.scenes=2`)")
     chosen = tuple(x.strip() for x in scenes.split(",") if x.strip()) if scenes is not None else None
     explicit = {"scene_check": {"completions": completions, "views": views, "scenes": chosen}}
-    _stage_command(["check-scenes"], run, None, preset, config, set_, force, executor, workers, False, None, explicit)
-    cfg = RunFolder(run).load_config()
+    cfg = _config(run, preset, config, set_, {"run": {"executor": executor, "workers": workers,
+                                                      "seed": None}, **explicit})
+    unknown = sorted(set(cfg.scene_check.scenes) - set(folder.units("scene")))
+    if unknown:  # before anything is run or saved, so the run's config keeps no bad id
+        raise CograspError(f"scene_check.scenes: {', '.join(unknown)} not among the run's scenes "
+                           f"({', '.join(sorted(folder.units('scene')))}; render more with render.scenes)")
+    _run_and_report(run, ["check-scenes"], None, cfg, force)
     # a fresh read of the manifest the stage wrote; the scenes it was asked for, else all
     md, _, _ = scene_table2(RunFolder(run), scenes=list(cfg.scene_check.scenes) or None)
     if not _state["quiet"]:

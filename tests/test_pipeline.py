@@ -735,6 +735,7 @@ def test_evaluate_scenes_checks_infer_from_the_camera_against_the_oracle_fed_row
     # a second set of scenes is named by id; an id the run never rendered is an error
     res = invoke("--quiet", "evaluate", "scenes", "--run", str(run), "--scenes", "scene-000,scene-009")
     assert res.exit_code == 1 and "scene-009 not among the run's scenes (scene-000" in res.output, res.output
+    assert RunFolder(run).load_config().scene_check.scenes == ()  # nothing saved from the bad call
     res = invoke("inspect", str(run))
     assert res.exit_code == 0, res.output
 
