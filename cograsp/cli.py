@@ -928,7 +928,7 @@ def evaluate_scenes(
     run's trials, beside the run's oracle-fed checks of the same objects. Needs rendered scenes
     (render.scenes > 0) and `cograsp check`. Writes scenes/<id>/scene_picks.h5 and
     <run>/reports/scenes/table2.md and .json (docs/perception.md)."""
-    from cograsp.labelers.scene_picks import scene_table2
+    from cograsp.labelers.scene_picks import check_scene_ids, scene_table2
 
     folder = RunFolder(run)
     if not folder.units("scene"):
@@ -938,10 +938,7 @@ def evaluate_scenes(
     explicit = {"scene_check": {"completions": completions, "views": views, "scenes": chosen}}
     cfg = _config(run, preset, config, set_, {"run": {"executor": executor, "workers": workers,
                                                       "seed": None}, **explicit})
-    unknown = sorted(set(cfg.scene_check.scenes) - set(folder.units("scene")))
-    if unknown:  # before anything is run or saved, so the run's config keeps no bad id
-        raise CograspError(f"scene_check.scenes: {', '.join(unknown)} not among the run's scenes "
-                           f"({', '.join(sorted(folder.units('scene')))}; render more with render.scenes)")
+    check_scene_ids(cfg.scene_check.scenes, folder.units("scene"))  # before anything is run or saved
     _run_and_report(run, ["check-scenes"], None, cfg, force)
     # a fresh read of the manifest the stage wrote; the scenes it was asked for, else all
     md, _, _ = scene_table2(RunFolder(run), scenes=list(cfg.scene_check.scenes) or None)

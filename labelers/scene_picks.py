@@ -433,11 +433,16 @@ def plan_checked_scenes(cfg, object_ids: list[str]) -> dict[str, list[str]]:
 
     scenes = plan_scenes(cfg, object_ids)
     chosen = cfg.scene_check.scenes
-    unknown = [s for s in chosen if s not in scenes]
+    check_scene_ids(chosen, scenes)
+    return {k: v for k, v in scenes.items() if not chosen or k in chosen}
+
+
+def check_scene_ids(chosen, scenes) -> None:
+    """ConfigError naming the ids of ``chosen`` (``scene_check.scenes``) not among ``scenes``."""
+    unknown = sorted(set(chosen) - set(scenes))
     if unknown:
         raise ConfigError(f"scene_check.scenes: {', '.join(unknown)} not among the run's scenes "
-                          f"({', '.join(scenes) or 'none'}; render more with render.scenes)")
-    return {k: v for k, v in scenes.items() if not chosen or k in chosen}
+                          f"({', '.join(sorted(scenes)) or 'none'}; render more with render.scenes)")
 
 
 register(Stage(name="check-scenes", kind="scene_picks",
