@@ -406,15 +406,29 @@ def regions_train(
                                                            "named by --ycb-objects")] = None,
     ycb_objects: Annotated[str | None, typer.Option("--ycb-objects", help="comma-separated YCB ids to train on "
                                                                            "(never score on these)")] = None,
+    camera_per_family: Annotated[int, typer.Option(
+        "--camera-per-family", help="also train on learned completions of rendered views (alone and in "
+                                    "clutter) of this many instances per family (seeds from 20000), as "
+                                    "`cograsp infer` completes a camera frame; 0: mesh clouds only")] = 0,
+    camera_val_per_family: Annotated[int, typer.Option(
+        "--camera-val-per-family", help="validation instances per family for the completed clouds")] = 3,
+    completion_model: Annotated[str | None, typer.Option(
+        "--completion-model", help="completion net for the completed clouds (default: the shipped one)")] = None,
+    work: Annotated[Path | None, typer.Option(
+        "--work", help="folder for the rendered views (kept: a rerun reuses them; default: "
+                       "<catalogue>/region-camera-data)")] = None,
+    workers: WorkersOpt = None,
     seed: SeedOpt = None,
 ) -> None:
     """Train the human-grasp region predictor on procedural instances (seeds from 1000: the
-    embedded default set is seed 0) and optionally annotated YCB scans. The shipped predictor
-    is `cograsp regions train --out training/data/region_net.pt` with the defaults."""
+    embedded default set is seed 0), optionally on learned completions of their rendered views
+    (--camera-per-family) and on annotated YCB scans. The shipped predictor is `cograsp regions
+    train --out training/data/region_net.pt` with the defaults (its JSON records the command)."""
     import numpy as np
 
     from cograsp.training.affordance import (
         RegionTrainSettings,
+        camera_train_val,
         mesh_sample,
         procedural_train_val,
         train_region_net,
@@ -425,6 +439,20 @@ def regions_train(
         task = bar.add_task("sampling training clouds", total=None)
         train, val = procedural_train_val(per_family, val_per_family, rng,
                                           progress=lambda i, n: bar.update(task, completed=i, total=n))
+    data: dict = {"command": command_line(), "per_family": per_family, "val_per_family": val_per_family,
+                  "camera_per_family": camera_per_family}
+    if camera_per_family > 0:
+        from cograsp.datasets.catalog import catalog_root
+
+        work = work or catalog_root() / "region-camera-data"
+        with _progress() as bar:
+            task = bar.add_task("rendering views, then completing them", total=None)
+            cam_train, cam_val = camera_train_val(
+                work, camera_per_family, camera_val_per_family, rng, completion_model=completion_model,
+                workers=workers or 2, progress=lambda i, n: bar.update(task, completed=i, total=n))
+        train, val = train + cam_train, val + cam_val
+        data.update(camera_val_per_family=camera_val_per_family, completion_model=completion_model or "shipped",
+                    work=str(work), completed_train_clouds=len(cam_train), completed_val_clouds=len(cam_val))
     if ycb_objects:
         from cograsp.datasets.regions import _load_scan, region_mask
 
@@ -444,10 +472,14 @@ def regions_train(
                        description=f"epoch {row['epoch']}: loss {row['loss']:.3f}, val AUROC {row['val_auroc']:.3f}")
 
         doc = train_region_net(train, val, out_path, RegionTrainSettings(epochs=epochs, seed=seed or 0),
-                               progress=report)
+                               progress=report, data=data)
     out.print(f"wrote {out_path} ({doc['n_parameters']} parameters, {doc['train_seconds'] / 60:.1f} min): "
               f"best epoch {doc['best_epoch']}, validation AUROC {doc['val_mean']['auroc']:.3f}, IoU "
               f"{doc['val_mean']['iou']:.3f} at threshold {doc['threshold']:.2f}", highlight=False)
+    if len(doc["val_by_source"]) > 1:
+        out.print("validation clouds by source: " + "; ".join(
+            f"{src} AUROC {m['auroc']:.3f}, IoU {m['iou']:.3f}" for src, m in doc["val_by_source"].items()),
+            highlight=False)
 
 
 @regions_app.command("evaluate")

@@ -95,8 +95,10 @@ class CompleteConfig:
 
 @dataclass(frozen=True)
 class RegionConfig:
-    model: str = opt("", "human-grasp region predictor checkpoint (empty: the one shipped in the package, "
-                         "trained on procedural instances only; `cograsp regions train` makes another)")
+    model: str = opt("", "human-grasp region predictor checkpoint, for every cloud (empty: the ones shipped "
+                         "in the package, trained on procedural instances only: region_net.pt, on mesh "
+                         "clouds; `cograsp infer` on a learned completion loads region_net_camera.pt, "
+                         "trained on such completions too; `cograsp regions train` makes another)")
     threshold: float = opt(0.0, "probability at or above which a face is in the predicted region "
                                 "(0: the checkpoint's, chosen on its validation objects)", low=0.0, high=0.99)
 

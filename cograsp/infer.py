@@ -18,7 +18,9 @@ the paper's chain without any mesh:
    to a robot: every output in "object" coordinates is in this table-aligned frame.
 4. **Complete** the partial cloud (``complete.method``: learned by default, the shipped net).
 5. **Human region**: the predictor's per-point probability on the completed cloud
-   (:mod:`cograsp.training.affordance`); the points at or above its threshold steer the hands.
+   (:mod:`cograsp.training.affordance`; ``region.model``, by default the shipped predictor for
+   the completion: ``region_net_camera.pt``, trained on learned completions of rendered views
+   too, for ``learned``); the points at or above its threshold steer the hands.
 6. **Hands**: ``n_hands`` hand grasps synthesised on the completed cloud (cloud mode), steered to
    the predicted region -- the predicted human grasps the robot must leave room for.
 7. **Robot candidates**: antipodal 2F-85 grasps with contacts on the completed cloud, collision
@@ -580,7 +582,7 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
 
     # 5. where people hold it
     t = step("predict the human region")
-    region_model = load_region_model(cfg.region.model or None)
+    region_model = load_region_model(cfg.region.model or None, completion=method)
     region_prob = predict_points(region_model.net, points, normals, n_points=region_model.n_points, rng=rng)
     threshold = cfg.region.threshold if cfg.region.threshold > 0 else region_model.threshold
     region = region_prob >= threshold

@@ -415,12 +415,15 @@ def scene_table2(run: RunFolder, out_dir: Path | None = None,
 
 
 def scene_fingerprint(cfg) -> str:
-    """The nets the inference loads: the pruning net, the completion net, the region predictor."""
+    """The nets the inference loads: the pruning net, the completion net, the region predictor
+    of each camera-fed completion (``scene_check.completions``)."""
     from cograsp.stages import model_fingerprint
+    from cograsp.training.affordance import shipped_name
     from cograsp.training.stage import PRETRAINED, resolve_checkpoint, select_fingerprint
 
+    regions = sorted({shipped_name(c) for c in cfg.scene_check.completions})
     nets = [select_fingerprint(cfg), model_fingerprint(cfg.complete.model, "completion_net.pt"),
-            model_fingerprint(cfg.region.model, "region_net.pt")]
+            *[model_fingerprint(cfg.region.model, name) for name in regions]]
     if cfg.scene_check.checkpoint:  # only then, so runs that do not set it keep their hash
         nets.append(model_fingerprint(str(resolve_checkpoint(cfg.scene_check.checkpoint)), PRETRAINED))
     return json.dumps(nets)

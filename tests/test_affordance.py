@@ -5,6 +5,7 @@ on held-out procedural instances, the hand stage's region choice, and bad input.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -85,11 +86,13 @@ def test_prediction_is_invariant_to_pose_and_point_order():
     assert abs(frame[:3, 0] @ [1, 0, 0]) > 0.99 and scale == pytest.approx(np.linalg.norm(p - p.mean(0), axis=1).max())
 
 
-def test_shipped_predictor_never_saw_the_default_set_or_ycb_and_finds_handles():
+@pytest.mark.parametrize("completion,name", [("oracle", "region_net.pt"), ("learned", "region_net_camera.pt")])
+def test_shipped_predictor_never_saw_the_default_set_or_ycb_and_finds_handles(completion, name):
     """Provenance from the checkpoint itself, and quality on instances it never saw: mean
-    per-point AUROC over one fresh instance per region family."""
-    m = A.load_region_model()
-    assert m.path == A.shipped_model_path() and 0 < m.threshold < 1
+    per-point AUROC over one fresh instance per region family (mesh clouds: the camera's
+    predictor is trained on them too, beside learned completions)."""
+    m = A.load_region_model(completion=completion)
+    assert m.path == A.shipped_model_path(completion) and m.path.name == name and 0 < m.threshold < 1
     seen = m.train_objects + m.val_objects
     assert seen and not any(o.endswith("-0") or o.startswith("ycb/") for o in seen)
     fresh = A.procedural_samples([987_654], 1024, np.random.default_rng(0))
@@ -217,3 +220,82 @@ def test_a_changed_model_file_makes_the_model_stages_stale(tmp_path):
     h = config_hash(oracle, STAGES["complete"])
     model.write_bytes(b"third")
     assert config_hash(oracle, STAGES["complete"]) == h
+
+
+def test_a_cloud_point_takes_the_label_of_the_nearest_surface():
+    """Hand-computed: a 10 cm box whose top face is the region; points just off (or inside,
+    near) the top are in it, points near the bottom or a side are not, whatever their offset."""
+    import trimesh
+
+    box = trimesh.creation.box(extents=(0.1, 0.1, 0.1))
+    top = box.face_normals[:, 2] > 0.5
+    pts = np.array([[0, 0, 0.053],     # 3 mm above the top
+                    [0.01, -0.02, 0.04],  # inside, 1 cm under the top (4 cm from any side)
+                    [0, 0, -0.052],    # under the bottom
+                    [0.054, 0, 0.0],   # off a side, level with the centre
+                    [0.048, 0, 0.035]])  # inside, nearer the side (2 mm) than the top (1.5 cm)
+    got = A.label_cloud(pts, box.vertices, box.faces, top, np.random.default_rng(0))
+    assert got.tolist() == [True, True, False, False, False]
+
+
+def test_camera_clouds_are_learned_completions_of_rendered_views_labelled_from_the_mesh(tmp_path, monkeypatch):
+    """The camera predictor's extra training clouds (`regions train --camera-per-family`), for
+    one family: a mug from the training seeds and one from the validation seeds, rendered alone
+    and in a scene together, completed by the shipped net, in the mug's frame, labelled from its
+    mesh: the handle's points are the labelled ones, the clouds lie on the mug (in the run's
+    object frame), their sources are recorded and reported by source after training (~20 s)."""
+    from scipy.spatial import cKDTree
+
+    from cograsp.records import ObjectRecord
+    from cograsp.run import RunFolder
+    from cograsp.store import read_file
+
+    monkeypatch.setattr(A, "region_families", lambda: ("mug",))
+    train, val = A.camera_train_val(tmp_path, 1, 1, np.random.default_rng(0), n_points=512, workers=1)
+    assert {s.object_id for s in train} == {"builtin/mug-20000"} and {s.object_id for s in val} == {"builtin/mug-60000"}
+    assert {s.source for s in train} == {s.source for s in val} == {"view", "scene"}
+    assert sum(s.source == "view" for s in train) == A.CAMERA_VIEWS
+    rec = ObjectRecord.from_arrays(*read_file(RunFolder(tmp_path / "run").path("builtin/mug-20000", "object"), "object"))
+    surf, _, face = A.sample_surface(rec.vertices, rec.faces, 20_000, np.random.default_rng(1))
+    handle = surf[rec.region_mask[face]]
+    on_handle_labels = []
+    for s in train:
+        assert s.points.shape == s.normals.shape == (512, 3) and s.labels.shape == (512,)
+        d_surface = cKDTree(surf).query(s.points)[0]
+        assert np.median(d_surface) < 0.004  # in the mug's own frame, on it (1.6-1.7 mm measured)
+        d_handle = cKDTree(handle).query(s.points)[0]
+        near = d_surface < 0.003  # points close to the true surface take the mesh's label
+        on_handle_labels.append(s.labels[near & (d_handle < 0.001)])
+        assert not s.labels[near & (d_handle > 0.01)].any()
+    on_handle_labels = np.concatenate(on_handle_labels)  # (where handle meets body: either way)
+    assert len(on_handle_labels) >= 10 and on_handle_labels.mean() >= 0.9
+    mesh_val = A.procedural_samples([50_000], 256, np.random.default_rng(2), families=["mug"])
+    settings = A.RegionTrainSettings(epochs=1, batch=4, n_points=128, net=TINY)
+    doc = A.train_region_net(train, val + mesh_val, tmp_path / "r.pt", settings, data={"camera_per_family": 1})
+    assert doc["data"] == {"camera_per_family": 1} and set(doc["val_by_source"]) == {"mesh", "view", "scene"}
+    assert doc["val_objects"] == ["builtin/mug-50000", "builtin/mug-60000"]
+
+
+def test_camera_frames_get_the_camera_predictor_by_default():
+    """With region.model empty, infer on a learned completion (and so evaluate scenes) loads the
+    shipped camera predictor, while a run's human-region stage keeps the mesh one for every
+    completion method; a configured model is used everywhere."""
+    from cograsp.config import build_config
+    from cograsp.datagen.grasps import region_fingerprint
+    from cograsp.labelers.scene_picks import scene_fingerprint
+    from cograsp.stages import model_fingerprint
+
+    camera, mesh = model_fingerprint("", "region_net_camera.pt"), model_fingerprint("", "region_net.pt")
+    assert camera != mesh and not camera.startswith("missing:")
+    for method in ("learned", "oracle"):
+        assert region_fingerprint(build_config(explicit={"complete": {"method": method}})) == mesh
+    assert A.shipped_name("learned") == "region_net_camera.pt"
+    assert A.shipped_name("partial") == A.shipped_name("oracle") == "region_net.pt"
+    learned_only = build_config(explicit={"scene_check": {"completions": ["learned"]}})
+    assert camera in scene_fingerprint(learned_only) and mesh not in scene_fingerprint(learned_only)
+    both = build_config(explicit={"scene_check": {"completions": ["learned", "partial"]}})
+    assert camera in scene_fingerprint(both) and mesh in scene_fingerprint(both)
+    mine = str(A.shipped_model_path())
+    for method in ("learned", "oracle"):
+        assert A.load_region_model(mine, completion=method).path == Path(mine)
+    assert A.load_region_model(completion="learned").path.name == "region_net_camera.pt"

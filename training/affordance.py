@@ -70,7 +70,9 @@ __all__ = [
     "RegionNetSettings",
     "RegionSample",
     "RegionTrainSettings",
+    "camera_train_val",
     "canonical_frame",
+    "completed_samples",
     "face_probabilities",
     "load_region_model",
     "mesh_sample",
@@ -81,6 +83,7 @@ __all__ = [
     "region_metrics",
     "sample_surface",
     "shipped_model_path",
+    "shipped_name",
     "train_region_net",
 ]
 
@@ -90,6 +93,13 @@ SCALE_UNIT = 0.1  # m; the radius feature is in decimetres
 MIN_REGION_SHARE = 0.02  # a predicted region under this share of the area is "no region"
 TRAIN_SEED_START = 1000  # procedural training seeds start here (the default set is seed 0)
 VAL_SEED_START = 50_000  # validation seeds: disjoint from training seeds by construction
+# completion-fed clouds (:func:`completed_samples`) come from instances no completion net of
+# ``cograsp train-completion`` trains, validates or tests on (its seeds start at 1000, 4000, 7000)
+COMPLETED_SEED_START = 20_000
+COMPLETED_VAL_SEED_START = 60_000
+LABEL_SURFACE_SAMPLES = 20_000  # a completed point takes the label of the nearest of these mesh samples
+CAMERA_VIEWS = 4  # completion-fed data: views of each object alone on the table ...
+CAMERA_SCENE_VIEWS = 3  # ... and views of each cluttered scene
 AUG_MAX_ANGLE = math.radians(10.0)  # training augmentation: random rotation up to this angle
 AUG_LOG_STRETCH = 0.2  # ... a stretch of each axis by a factor in [e^-0.2, e^0.2] (0.82-1.22)
 AUG_JITTER_M = 0.001  # ... and Gaussian jitter of the points, metres
@@ -97,9 +107,24 @@ AUG_JITTER_M = 0.001  # ... and Gaussian jitter of the points, metres
 FLIPS = np.array([[1, 1, 1], [-1, -1, 1], [-1, 1, -1], [1, -1, -1]], np.float32)
 
 
-def shipped_model_path() -> Path:
-    """The predictor checkpoint shipped in the package (``cograsp/training/data``)."""
-    return Path(str(resources.files("cograsp.training").joinpath("data", "region_net.pt")))
+SHIPPED = "region_net.pt"  # the shipped predictor: mesh clouds of procedural instances
+# completion methods whose camera frames `cograsp infer` reads with a shipped predictor of their
+# own, trained on clouds that method makes as well as on mesh clouds: a learned completion of a
+# camera's view is not a mesh sample. (A run's human-region stage loads SHIPPED for every
+# method: the perception-fed run tables of docs/perception.md were measured so.)
+SHIPPED_FOR = {"learned": "region_net_camera.pt"}
+
+
+def shipped_name(completion: str = "oracle") -> str:
+    """The file name in ``cograsp/training/data`` of the shipped predictor for a camera frame
+    completed by ``completion``: :data:`SHIPPED_FOR`, else :data:`SHIPPED`."""
+    return SHIPPED_FOR.get(completion, SHIPPED)
+
+
+def shipped_model_path(completion: str = "oracle") -> Path:
+    """The predictor checkpoint shipped in the package for clouds completed by ``completion``
+    (:func:`shipped_name`; the default, :data:`SHIPPED`)."""
+    return Path(str(resources.files("cograsp.training").joinpath("data", shipped_name(completion))))
 
 
 # -- geometry ----------------------------------------------------------------------------------
@@ -248,12 +273,15 @@ class RegionNet(nn.Module):
 @dataclass(frozen=True)
 class RegionSample:
     """One object's labelled surface cloud: points (N, 3), normals (N, 3) float, metres,
-    object frame; labels (N,) bool (in the human grasp region)."""
+    object frame; labels (N,) bool (in the human grasp region). ``source``: "mesh" (sampled
+    on the mesh), or "view" / "scene" (a learned completion of a view of the object alone /
+    in clutter, :func:`completed_samples`)."""
 
     object_id: str
     points: np.ndarray
     normals: np.ndarray
     labels: np.ndarray
+    source: str = "mesh"
 
 
 def region_families() -> tuple[str, ...]:
@@ -299,6 +327,81 @@ def mesh_sample(object_id: str, vertices: np.ndarray, faces: np.ndarray, face_ma
     """A labelled cloud of any mesh with a per-face region mask (e.g. an annotated YCB scan)."""
     pts, nrm, face = sample_surface(vertices, faces, n_points, rng)
     return RegionSample(object_id, pts, nrm, np.asarray(face_mask, bool)[face])
+
+
+def label_cloud(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, face_mask: np.ndarray,
+                rng: np.random.Generator, n_surface: int = LABEL_SURFACE_SAMPLES) -> np.ndarray:
+    """(N,) bool: each point's label is the region bit of the nearest of ``n_surface`` points
+    sampled on the mesh (same frame). For clouds that only approximate the surface (a learned
+    completion): a point off the surface takes the label of the part it stands for."""
+    from scipy.spatial import cKDTree
+
+    surf, _, face = sample_surface(vertices, faces, n_surface, rng)
+    _, nearest = cKDTree(surf).query(np.asarray(points, np.float64))
+    return np.asarray(face_mask, bool)[face[nearest]]
+
+
+def completed_samples(run_dir: Path, ids: Sequence[str], n_points: int, rng: np.random.Generator, *,
+                      completion_model: str | Path | None = None, merge_view: bool = True,
+                      progress: Callable[[int, int], None] | None = None) -> list[RegionSample]:
+    """Labelled **learned completions** of every rendered view of ``ids`` in the run folder
+    ``run_dir`` (single-object views and cluttered scenes, as
+    :func:`cograsp.training.completion.render_data` writes them): each view is completed as
+    ``cograsp infer`` completes a camera frame (the completion net, ``merge_view`` as
+    ``complete.merge_view``), in the object's frame, and labelled by :func:`label_cloud`
+    against the object's mesh. The predictor then learns the cloud it will see from a camera,
+    not only clean mesh samples. Sample ids are the object ids (a view never splits an object
+    across training and validation)."""
+    from cograsp.datagen.completion import complete_partial, load_completion_net
+    from cograsp.records import ObjectRecord
+    from cograsp.run import RunFolder
+    from cograsp.store import read_file
+    from cograsp.training.completion import collect_samples
+
+    run = RunFolder(Path(run_dir))
+    net = load_completion_net(completion_model or None)
+    views = collect_samples(run.root, ids)
+    records: dict[str, ObjectRecord] = {}
+    out = []
+    for i, v in enumerate(views):
+        if v.object_id not in records:
+            records[v.object_id] = ObjectRecord.from_arrays(*read_file(run.path(v.object_id, "object"), "object"))
+        rec = records[v.object_id]
+        pts, nrm = complete_partial("learned", v.points_in_object, v.world_from_object, v.world_from_camera,
+                                    n_points, rng, object_id=v.object_id, net=net, merge_view=merge_view)
+        labels = label_cloud(pts, rec.vertices, rec.faces, rec.region_mask, rng)
+        out.append(RegionSample(v.object_id, pts.astype(np.float64), nrm.astype(np.float64), labels, v.source))
+        if progress is not None:
+            progress(i + 1, len(views))
+    return out
+
+
+def camera_train_val(work: Path, per_family: int, val_per_family: int, rng: np.random.Generator, *,
+                     completion_model: str | Path | None = None, n_points: int = 2048, workers: int = 2,
+                     reporter: Any = None, progress: Callable[[int, int], None] | None = None,
+                     ) -> tuple[list[RegionSample], list[RegionSample]]:
+    """Completion-fed training and validation clouds (:func:`completed_samples`) of
+    ``per_family`` / ``val_per_family`` instances of every region family from
+    :data:`COMPLETED_SEED_START` / :data:`COMPLETED_VAL_SEED_START`, rendered into ``work``
+    with the render stage: :data:`CAMERA_VIEWS` views of each object alone, and half as many
+    cluttered scenes of four as objects, :data:`CAMERA_SCENE_VIEWS` views each (the render
+    stage's camera, noise and image size). Finished renders are kept: a rerun renders only
+    what is missing."""
+    from cograsp.training.completion import DataSettings, render_data
+
+    families = region_families()
+    train_ids = [f"builtin/{f}-{s}" for f in families
+                 for s in range(COMPLETED_SEED_START, COMPLETED_SEED_START + per_family)]
+    val_ids = [f"builtin/{f}-{s}" for f in families
+               for s in range(COMPLETED_VAL_SEED_START, COMPLETED_VAL_SEED_START + val_per_family)]
+    ids = train_ids + val_ids
+    data = DataSettings(n_views=CAMERA_VIEWS, scenes=max(1, len(ids) // 2), objects_per_scene=4,
+                        scene_views=CAMERA_SCENE_VIEWS)
+    render_data(Path(work) / "run", ids, data, catalog=Path(work) / "catalog", workers=workers, reporter=reporter)
+    train = completed_samples(Path(work) / "run", train_ids, n_points, rng, completion_model=completion_model,
+                              progress=progress)
+    val = completed_samples(Path(work) / "run", val_ids, n_points, rng, completion_model=completion_model)
+    return train, val
 
 
 def _augment(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -400,12 +503,21 @@ def _best_threshold(probs: list[np.ndarray], samples: Sequence[RegionSample]) ->
     return float(grid[int(np.nanargmax(scores))])
 
 
+def _mean_metrics(rows: Sequence[dict[str, float]]) -> dict[str, float]:
+    """The mean of each metric over clouds (NaN-aware: a one-class cloud has no AUROC)."""
+    with np.errstate(all="ignore"):
+        return {k: float(np.nanmean([r[k] for r in rows])) if rows else float("nan") for k in
+                ("auroc", "iou", "predicted_share", "true_share")}
+
+
 def train_region_net(train: Sequence[RegionSample], val: Sequence[RegionSample], out: Path,
                      settings: RegionTrainSettings | None = None, *,
-                     progress: Callable[[dict], None] | None = None) -> dict[str, Any]:
+                     progress: Callable[[dict], None] | None = None,
+                     data: dict[str, Any] | None = None) -> dict[str, Any]:
     """Train :class:`RegionNet` on ``train`` and keep the epoch with the best mean validation
     AUROC; write ``out`` (a checkpoint) and ``out.with_suffix('.json')`` (recipe, objects,
-    history, threshold, validation metrics). Returns that JSON document.
+    history, threshold, validation metrics, and ``data``: how the clouds were made). Returns
+    that JSON document. Several clouds of one object (its views) share its ``object_id``.
 
     The validation objects choose the epoch and the threshold; they are never trained on.
     """
@@ -449,9 +561,14 @@ def train_region_net(train: Sequence[RegionSample], val: Sequence[RegionSample],
     model.eval()
     probs = _val_probs(model, val, s.n_points)
     threshold = _best_threshold(probs, val)
-    per_val = {v.object_id: region_metrics(p, v.labels, threshold) for p, v in zip(probs, val, strict=True)}
+    scored = [(v, region_metrics(p, v.labels, threshold)) for p, v in zip(probs, val, strict=True)]
+    per_val = {oid: _mean_metrics([m for v, m in scored if v.object_id == oid])
+               for oid in sorted({v.object_id for v in val})}
+    by_source = {src: _mean_metrics([m for v, m in scored if v.source == src])
+                 for src in sorted({v.source for v in val})}
     doc = {
         "recipe": {**{k: v for k, v in asdict(s).items() if k != "net"}, "net": s.net.as_dict()},
+        "data": data or {},
         "train_objects": sorted({t.object_id for t in train}),
         "val_objects": sorted(per_val),
         "threshold": threshold,
@@ -459,6 +576,7 @@ def train_region_net(train: Sequence[RegionSample], val: Sequence[RegionSample],
         "history": history,
         "val": per_val,
         "val_mean": {k: float(np.nanmean([m[k] for m in per_val.values()])) for k in ("auroc", "iou")},
+        "val_by_source": by_source,
         "n_parameters": model.n_parameters(),
         "train_seconds": time.perf_counter() - t0,
     }
@@ -491,9 +609,10 @@ class RegionModel:
 _LOADED: dict[tuple[str, float], RegionModel] = {}
 
 
-def load_region_model(path: Path | str | None = None) -> RegionModel:
-    """Load a predictor checkpoint (None or "": the shipped one), cached per process."""
-    p = Path(path) if path else shipped_model_path()
+def load_region_model(path: Path | str | None = None, *, completion: str = "oracle") -> RegionModel:
+    """Load a predictor checkpoint, cached per process. None or "": the shipped one for clouds
+    completed by ``completion`` (``complete.method``; :func:`shipped_name`)."""
+    p = Path(path) if path else shipped_model_path(completion)
     if not p.is_file():
         raise DataError(f"{p}: no human-grasp region predictor here; train one with "
                         "`cograsp regions train` or set region.model")
