@@ -407,11 +407,11 @@ def regions_train(
     ycb_objects: Annotated[str | None, typer.Option("--ycb-objects", help="comma-separated YCB ids to train on "
                                                                            "(never score on these)")] = None,
     camera_per_family: Annotated[int, typer.Option(
-        "--camera-per-family", help="also train on learned completions of rendered views (alone and in "
-                                    "clutter) of this many instances per family (seeds from 20000), as "
-                                    "`cograsp infer` completes a camera frame; 0: mesh clouds only")] = 0,
+        "--camera-per-family", min=0, help="also train on learned completions of rendered views (alone and "
+                                           "in clutter) of this many instances per family (seeds from 20000), "
+                                           "as `cograsp infer` completes a camera frame; 0: mesh clouds only")] = 0,
     camera_val_per_family: Annotated[int, typer.Option(
-        "--camera-val-per-family", help="validation instances per family for the completed clouds")] = 3,
+        "--camera-val-per-family", min=0, help="validation instances per family for the completed clouds")] = 3,
     completion_model: Annotated[str | None, typer.Option(
         "--completion-model", help="completion net for the completed clouds (default: the shipped one)")] = None,
     work: Annotated[Path | None, typer.Option(
@@ -422,8 +422,10 @@ def regions_train(
 ) -> None:
     """Train the human-grasp region predictor on procedural instances (seeds from 1000: the
     embedded default set is seed 0), optionally on learned completions of their rendered views
-    (--camera-per-family) and on annotated YCB scans. The shipped predictor is `cograsp regions
-    train --out training/data/region_net.pt` with the defaults (its JSON records the command)."""
+    (--camera-per-family) and on annotated YCB scans. The shipped predictors: `cograsp regions
+    train --out training/data/region_net.pt` (the defaults; runs' human-region stage) and
+    `cograsp regions train --camera-per-family 12 --out training/data/region_net_camera.pt`
+    (`cograsp infer` on a learned completion); the JSON beside each records its recipe."""
     import numpy as np
 
     from cograsp.training.affordance import (
