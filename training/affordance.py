@@ -387,12 +387,13 @@ def camera_train_val(work: Path, per_family: int, val_per_family: int, rng: np.r
     cluttered scenes of four as objects, :data:`CAMERA_SCENE_VIEWS` views each (the render
     stage's camera, noise and image size). Finished renders are kept: a rerun renders only
     what is missing."""
+    from cograsp.datasets.procedural import builtin_id
     from cograsp.training.completion import DataSettings, render_data
 
     families = region_families()
-    train_ids = [f"builtin/{f}-{s}" for f in families
+    train_ids = [builtin_id(f, s) for f in families
                  for s in range(COMPLETED_SEED_START, COMPLETED_SEED_START + per_family)]
-    val_ids = [f"builtin/{f}-{s}" for f in families
+    val_ids = [builtin_id(f, s) for f in families
                for s in range(COMPLETED_VAL_SEED_START, COMPLETED_VAL_SEED_START + val_per_family)]
     ids = train_ids + val_ids
     data = DataSettings(n_views=CAMERA_VIEWS, scenes=max(1, len(ids) // 2), objects_per_scene=4,
