@@ -25,9 +25,13 @@ from cograsp.errors import ConfigError
 
 
 def opt(default: Any, help: str, *, low: float | None = None, high: float | None = None,
-        choices: tuple[Any, ...] | None = None) -> Any:
-    """A config field: its default, a one-line help text and its valid range or choices."""
-    meta = {"help": help, "low": low, "high": high, "choices": choices}
+        choices: tuple[Any, ...] | None = None, digest: bool = True) -> Any:
+    """A config field: its default, a one-line help text and its valid range or choices.
+
+    ``digest=False`` leaves the field out of :meth:`Config.hash_of`: for a field that only some
+    methods of a section read, whose stages add it to their own fingerprint where it matters (so
+    adding the field keeps every existing run's files up to date)."""
+    meta = {"help": help, "low": low, "high": high, "choices": choices, "digest": digest}
     if isinstance(default, (list, dict)):
         raise TypeError("use tuples for sequence defaults (configs are frozen)")
     return field(default=default, metadata=meta)
@@ -91,6 +95,11 @@ class CompleteConfig:
     merge_view: bool = opt(True, "learned: pool the net's points with the view's own and thin back to "
                                  "n_points, so seen parts keep the camera's measurements (chosen on "
                                  "validation objects, docs/perception.md)")
+    view_normals: bool = opt(False, "learned, symmetry: completed points on the seen surface (within 3 mm of a "
+                                    "view point) take the view's own normal there (PCA over the camera's "
+                                    "points, facing the camera) instead of one fitted to the completed "
+                                    "cloud, which the net's points blur (docs/perception.md, 'Normals')",
+                             digest=False)
 
 
 @dataclass(frozen=True)
@@ -250,7 +259,8 @@ class Config:
 
     def hash_of(self, *sections: str) -> str:
         """A short digest of the named sections, used to decide whether a file is up to date."""
-        blob = json.dumps({s: _section_dict(getattr(self, s)) for s in sections}, sort_keys=True)
+        blob = json.dumps({s: _section_dict(getattr(self, s), digest_only=True) for s in sections},
+                          sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -292,9 +302,11 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 }
 
 
-def _section_dict(section: Any) -> dict[str, Any]:
+def _section_dict(section: Any, digest_only: bool = False) -> dict[str, Any]:
     out = {}
     for f in fields(section):
+        if digest_only and not f.metadata.get("digest", True):
+            continue
         value = getattr(section, f.name)
         out[f.name] = list(value) if isinstance(value, tuple) else value
     return out

@@ -576,7 +576,7 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
     # the object frame plays the world: world_from_object = I, world_from_camera = object_from_camera
     points, normals = complete_partial(method, partial, np.eye(4), object_from_camera, c.n_points, rng,
                                        object_id=source or "the camera frame", net=net,
-                                       merge_view=c.merge_view)
+                                       merge_view=c.merge_view, seen_normals=c.view_normals)
     points, normals = points.astype(np.float64), normals.astype(np.float64)
     timings["complete_s"] = time.perf_counter() - t
 
@@ -647,6 +647,7 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
         "checkpoint": str(ckpt), "checkpoint_sha256": sha256_file(ckpt),
         "completion": "learned+view" if method == "learned" and c.merge_view else method,
         "completion_model": "" if net is None else str(net.path),
+        "normals": "pca+view" if c.view_normals and method != "partial" else "pca",
         "region_model": str(region_model.path), "region_threshold": float(threshold),
         "region_share": float(region.mean()),
         "table": {"method": table.method, "inliers": table.inliers,

@@ -151,7 +151,8 @@ COMPLETION = FileKind(
            "view": "views.h5 view completed from (-1: oracle; since cograsp/1.3)",
            "model": "completion checkpoint (learned; else empty)",
            "model_sha256": "its sha256 (learned; else empty)",
-           "normals": "mesh (face normals) | pca (k-NN PCA, oriented outward)"},
+           "normals": "mesh (face normals) | pca (k-NN PCA, oriented outward) | pca+view (pca, the seen "
+                     "surface's from the view alone: complete.view_normals)"},
 )
 
 ROBOT = FileKind(

@@ -26,7 +26,9 @@ fitted per cloud, so the net sees true sizes.
 **Normals** of ``partial``/``symmetry``/``learned`` clouds are estimated
 (:func:`estimate_normals`): the smallest principal axis of each point's ``k`` nearest
 neighbours, flipped to point towards the camera (``partial``: every point was seen, so its
-outward side faces the camera) or away from the cloud's centroid (completed clouds).
+outward side faces the camera) or away from the cloud's centroid (completed clouds), and those
+of points the camera saw to face it (:func:`face_camera`). With ``seen_normals`` the points on
+the seen surface take the view's own normals instead (:func:`view_normals`).
 """
 
 from __future__ import annotations
@@ -186,6 +188,25 @@ def face_camera(points: np.ndarray, normals: np.ndarray, seen: np.ndarray, camer
     d, _ = cKDTree(np.asarray(seen, np.float64)).query(p)
     flip = (d <= within) & (np.einsum("ni,ni->n", out, np.asarray(camera, np.float64) - p) < 0)
     out[flip] *= -1
+    return out
+
+
+def view_normals(points: np.ndarray, normals: np.ndarray, seen: np.ndarray, camera: np.ndarray,
+                 within: float = SEEN_DISTANCE_M, k: int = NORMAL_K) -> np.ndarray:
+    """``normals`` (n, 3) with those of the ``points`` (n, 3) lying within ``within`` metres of
+    a ``seen`` point (the view's own, (p, 3)) replaced by the view's normal at the nearest seen
+    point: PCA over the view's points alone, facing ``camera`` (3,). A completed cloud mixes the
+    camera's points with the net's, a few millimetres off the surface, so a normal fitted to the
+    mix is blurred where the camera measured the surface best."""
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(points, np.float64)
+    s = np.asarray(seen, np.float64)
+    out = np.array(normals, np.float64)
+    d, j = cKDTree(s).query(p)
+    on = d <= within
+    if on.any():
+        out[on] = estimate_normals(s, k, toward=camera)[j[on]]
     return out
 
 
@@ -402,14 +423,16 @@ def learned_completion(net: LoadedNet, points_in_view: np.ndarray, n: int,
 def complete_partial(method: str, points_in_object: np.ndarray, world_from_object: np.ndarray,
                      world_from_camera: np.ndarray, n: int, rng: np.random.Generator, *,
                      object_id: str, net: LoadedNet | None = None,
-                     merge_view: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                     merge_view: bool = False,
+                     seen_normals: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """PC^c of one partial view by ``method`` (partial | symmetry | learned).
 
     points_in_object : (p, 3) the view's points, object frame, metres; world_from_object,
     world_from_camera : (4, 4) the object's and the camera's poses. ``merge_view`` (learned):
     the net's points and the view's own (``n`` each) are pooled and thinned back to ``n`` by
     farthest-point sampling, so seen parts keep the camera's measurements (as PoinTr adds its
-    input to its prediction). Returns points and outward
+    input to its prediction). ``seen_normals`` (learned, symmetry): points on the seen surface
+    take the view's own normals (:func:`view_normals`). Returns points and outward
     unit normals, (n, 3) float32 each, object frame.
     """
     p_obj = check_partial(points_in_object, object_id)
@@ -423,6 +446,8 @@ def complete_partial(method: str, points_in_object: np.ndarray, world_from_objec
     elif method == "symmetry":
         pts = thin(mirror_completion(p_view), n, rng)
         normals = face_camera(pts, estimate_normals(pts), p_view, camera_in_view)
+        if seen_normals:
+            normals = view_normals(pts, normals, p_view, camera_in_view)
     elif method == "learned":
         if net is None:
             raise ConfigError("the learned completion needs a checkpoint (net=...)")
@@ -430,6 +455,8 @@ def complete_partial(method: str, points_in_object: np.ndarray, world_from_objec
         if merge_view:
             pts = thin(np.concatenate([pts, thin(p_view, n, rng)]), n, rng)
         normals = face_camera(pts, estimate_normals(pts), p_view, camera_in_view)
+        if seen_normals:
+            normals = view_normals(pts, normals, p_view, camera_in_view)
     else:
         raise ConfigError(f"unknown completion method {method!r} (known: {', '.join(METHODS)})")
     object_from_view = np.linalg.inv(view_from_object)

@@ -208,8 +208,8 @@ def complete_stage(ctx: UnitContext) -> Product:
     points, normals = complete_partial(
         c.method, pts, arrays["world_from_object"], arrays["cameras/world_from_camera"][c.view],
         c.n_points, ctx.rng(), object_id=f"{ctx.unit} (view {c.view})", net=net,
-        merge_view=c.merge_view)
-    attrs.update(view=c.view, normals="pca")
+        merge_view=c.merge_view, seen_normals=c.view_normals)
+    attrs.update(view=c.view, normals="pca+view" if c.view_normals and c.method != "partial" else "pca")
     if net is not None:
         attrs.update(model=net.path, model_sha256=net.sha256)
     return Product({"points": points, "normals": normals}, attrs)
@@ -228,10 +228,13 @@ register(Stage(name="scenes", kind="scene", sections=("render",), reads=("object
                plan="cograsp.datagen.views:plan_scenes",
                help="cluttered scenes: objects dropped on a table, settled and rendered"))
 def complete_fingerprint(cfg: Config) -> str:
-    """The completion net the learned method loads, by content ("" for the other methods)."""
+    """The completion net the learned method loads, by content ("" for the other methods), and
+    ``complete.view_normals`` where it is on and read (learned, symmetry)."""
     from cograsp.stages import model_fingerprint
 
-    return model_fingerprint(cfg.complete.model, "completion_net.pt") if cfg.complete.method == "learned" else ""
+    c = cfg.complete
+    out = model_fingerprint(c.model, "completion_net.pt") if c.method == "learned" else ""
+    return out + "+view_normals" if c.view_normals and c.method in ("learned", "symmetry") else out
 
 
 register(Stage(name="complete", kind="completion", sections=("complete",), reads=("object",),

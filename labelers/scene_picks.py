@@ -426,6 +426,8 @@ def scene_fingerprint(cfg) -> str:
             *[model_fingerprint(cfg.region.model, name) for name in regions]]
     if cfg.scene_check.checkpoint:  # only then, so runs that do not set it keep their hash
         nets.append(model_fingerprint(str(resolve_checkpoint(cfg.scene_check.checkpoint)), PRETRAINED))
+    if cfg.complete.view_normals:  # (not in the section's digest: docs of opt(digest=False))
+        nets.append("view_normals")
     return json.dumps(nets)
 
 

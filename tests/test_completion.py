@@ -27,6 +27,7 @@ from cograsp.datagen.completion import (
     mirror_completion,
     normalise,
     transform,
+    view_normals,
     world_from_view,
 )
 from cograsp.errors import DataError
@@ -239,3 +240,43 @@ def test_seen_normals_face_the_camera_inside_a_bowl():
     assert np.mean(np.einsum("ij,ij->i", fixed, true) > 0) > 0.95
     far = face_camera(inner, naive, seen + [0.0, 0.0, 1.0], camera)  # nothing seen nearby
     np.testing.assert_array_equal(far, naive)
+
+
+def test_view_normals_take_the_cameras_normal_on_the_seen_surface():
+    """A plane the camera saw (z = 0, normal +z) and a completed cloud of it whose points lie
+    1.5 mm about it (at most 2), as a net's do: the normals fitted to the completed cloud are
+    blurred, the view's own are exact (every such point is within 3 mm of the view's 1 mm grid);
+    points beyond 3 mm of the view (an unseen underside) keep theirs."""
+    rng = np.random.default_rng(1)
+    grid = np.linspace(-0.05, 0.05, 101)
+    seen = np.c_[np.stack(np.meshgrid(grid, grid), -1).reshape(-1, 2), np.zeros(101 * 101)]
+    near = np.c_[rng.uniform(-0.05, 0.05, (800, 2)), np.clip(rng.normal(0, 0.0015, 800), -0.002, 0.002)]
+    under = np.c_[rng.uniform(-0.05, 0.05, (100, 2)), np.full(100, -0.02)]
+    pts, camera = np.concatenate([near, under]), np.array([0.0, 0.0, 0.5])
+    fitted = face_camera(pts, estimate_normals(pts), seen, camera)
+    fixed = view_normals(pts, fitted, seen, camera)
+
+    def error_deg(n):
+        return np.degrees(np.arccos(np.clip(n[:, 2], -1, 1)))
+
+    assert np.median(error_deg(fitted[:800])) > 4
+    assert error_deg(fixed[:800]).max() < 1e-6
+    np.testing.assert_array_equal(fixed[800:], fitted[800:])
+
+
+def test_view_normals_option_keeps_existing_hashes_and_marks_the_stages_that_read_it():
+    """complete.view_normals is left out of the section digest (opt(digest=False)): turning it on
+    changes the hash of a learned complete stage and of check-scenes through their fingerprints,
+    not that of an oracle completion (which never reads it) nor of any other stage."""
+    from cograsp.config import build_config
+    from cograsp.stages import STAGES, config_hash, load_stages
+
+    load_stages()
+    for method, changes in (("oracle", False), ("learned", True), ("symmetry", True), ("partial", False)):
+        off = build_config(preset="tiny", sets=[f"complete.method={method}"])
+        on = build_config(preset="tiny", sets=[f"complete.method={method}", "complete.view_normals=true"])
+        assert off.hash_of("complete") == on.hash_of("complete")
+        assert (config_hash(off, STAGES["complete"]) != config_hash(on, STAGES["complete"])) == changes
+        assert config_hash(off, STAGES["check-scenes"]) != config_hash(on, STAGES["check-scenes"])
+        assert config_hash(off, STAGES["robot-grasps"]) == config_hash(on, STAGES["robot-grasps"])
+    assert "view_normals" in json.loads(on.section_json("complete"))  # still recorded in the files
