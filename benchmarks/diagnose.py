@@ -1,7 +1,7 @@
 """Where CoGrasp's Table 2 loses, stage by stage, on a checked run's test objects.
 
     python benchmarks/diagnose.py --run RUN [--objects a,b] [--rules] [--json FILE]
-    python benchmarks/diagnose.py --run RUN --camera [--nets shipped,other.pt] [--json FILE]
+    python benchmarks/diagnose.py --run RUN --camera [--nets shipped,other.pt] [--set K=V] [--json FILE]
 
 Reads what `cograsp check` wrote for the K random candidates of each object
 (``picks_candidates.h5``) beside the labels, the hands and the selection, and prints, per test
@@ -31,7 +31,9 @@ object and pooled (test objects of the run's split or folds by default):
 ``--camera`` asks the same of the camera-fed picks of ``cograsp evaluate scenes`` instead: for
 every checked frame of ``reports/scenes/<completion>/table2.json`` it reruns ``infer`` with the
 seed ``evaluate scenes`` used (so the same clouds, hands and candidates), maps them into the true
-object's frame, and prints per object: the region predictor (AUROC of its probability on the
+object's frame, and prints per object: the completed cloud's normals (median angle to the true
+surface's normal at the closest mesh point, and the share pointing inwards, over 90 degrees off),
+the region predictor (AUROC of its probability on the
 completed cloud against "within 1 cm of the true region"; the share of the points that steered
 the hands lying on the true region), the predicted hands (share of their contact vertices, within
 5 mm of the completed cloud, within 1 cm of the true region), the candidates (share whose
@@ -39,7 +41,10 @@ gripper keeps 1 cm off the true region, ``region_clear``: of all, of the quality
 net ranks, and of the P = 2 that each ``--nets`` net ranks first), and beside them the camera
 CoGrasp picks' stability and the *both* rates oracle-fed → camera from the table::
 
-    python benchmarks/diagnose.py --run RUN --camera [--nets shipped,other.pt]
+    python benchmarks/diagnose.py --run RUN --camera [--nets shipped,other.pt] [--set KEY=VALUE]
+
+``--set`` overrides the run's config for the reruns (e.g. ``complete.view_normals=true``: then
+the run's table must come from an ``evaluate scenes`` with the same setting).
 
 AUROC is computed within each object (candidates of different objects are not ranked against
 each other) and averaged over the objects where both classes occur; "n/a" where none does.
@@ -175,13 +180,27 @@ def compare_rules(run: Path, objects: list[str]) -> dict:
     return {"objects": used, "rules": out}
 
 
-def camera_stages(run: Path, nets: list[str], completion: str = "learned") -> dict:
+def normal_errors(rec, points: np.ndarray, normals: np.ndarray) -> dict:
+    """The completed cloud's normals against the true surface's (the face normal of the closest
+    point of the object's mesh, its own frame): the median angle (degrees) and the share of
+    normals more than 90 degrees off (pointing inwards)."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(rec.vertices, rec.faces, process=False)
+    _, _, tri = trimesh.proximity.closest_point(mesh, points)
+    cos = np.einsum("ij,ij->i", normals / np.linalg.norm(normals, axis=1, keepdims=True), mesh.face_normals[tri])
+    angle = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    return {"normal_error_deg": float(np.median(angle)), "normals_flipped": float((angle > 90).mean())}
+
+
+def camera_stages(run: Path, nets: list[str], completion: str = "learned", sets: list[str] | None = None) -> dict:
     """Per checked camera frame of ``evaluate scenes``: region, hands and candidates against the
     true region (see the module docstring); ``nets``: pruning nets ("shipped" or a path)."""
     import dataclasses
 
     from scipy.spatial import cKDTree
 
+    from cograsp.config import build_config
     from cograsp.errors import DataError
     from cograsp.infer import infer_frame, scene_frame
     from cograsp.labelers.picks import region_clear, region_samples
@@ -197,7 +216,7 @@ def camera_stages(run: Path, nets: list[str], completion: str = "learned") -> di
     if not table.is_file():
         raise DataError(f"{table}: missing; run `cograsp evaluate scenes --run {run}` first")
     t2 = json.loads(table.read_text())
-    cfg = folder.load_config()
+    cfg = build_config(base=folder.load_config(), sets=sets)
     cfg = dataclasses.replace(cfg, complete=dataclasses.replace(cfg.complete, method=completion))
     paths = [resolve_checkpoint("" if n == "shipped" else n) for n in nets]
     rows = []
@@ -223,9 +242,10 @@ def camera_stages(run: Path, nets: list[str], completion: str = "learned") -> di
             row["candidates"] = len(clear)
             row["clear_all"] = float(clear.mean()) if len(clear) else None
             row["clear_gated"] = float(clear[ranked].mean()) if len(ranked) else None
+            pts = res.points @ t[:3, :3].T + t[:3, 3]
+            row.update(normal_errors(rec, pts, res.normals @ t[:3, :3].T))
             if tree is None:
                 continue
-            pts = res.points @ t[:3, :3].T + t[:3, 3]
             on = tree.query(pts)[0] < 0.01
             row["region_auroc"] = float(auroc(res.region_prob, on)) if 0 < on.sum() < len(on) else None
             row["steering_on_true"] = float(on[res.region].mean()) if res.region.any() else None
@@ -245,7 +265,8 @@ def camera_stages(run: Path, nets: list[str], completion: str = "learned") -> di
         vals = [v for v in vals if v is not None]
         return float(np.mean(vals)) if vals else float("nan")
 
-    keys = ["region_auroc", "steering_on_true", "hand_contacts_on_true", "clear_all", "clear_gated",
+    keys = ["normal_error_deg", "normals_flipped", "region_auroc", "steering_on_true", "hand_contacts_on_true",
+            "clear_all", "clear_gated",
             *(f"top2_clear/{n}" for n in nets)]
     objects = {}
     for oid in sorted({r["object_id"] for r in rows}) + ["all"]:
@@ -276,18 +297,21 @@ def main(argv: list[str] | None = None) -> int:
                     help="instead: the camera-fed picks of `cograsp evaluate scenes`, stage by stage")
     ap.add_argument("--nets", default="shipped",
                     help="--camera: comma-separated pruning nets whose top 2 to score (shipped or a .pt)")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help="--camera: a config override on top of the run's (e.g. complete.view_normals=true)")
     a = ap.parse_args(argv)
     if a.camera:
         nets = [n.strip() for n in a.nets.split(",") if n.strip()]
-        d = camera_stages(a.run, nets)
-        print("| object (frames) | region AUROC | steering points on the true region | hand contacts on the "
+        d = camera_stages(a.run, nets, sets=a.sets)
+        print("| object (frames) | normal error (median °) / flipped | region AUROC | steering points on the true region | hand contacts on the "
               "true region | candidates clear of it | gated clear | top 2 clear (" + " / ".join(nets)
               + ") | camera CoGrasp stable | both: oracle-fed → camera |")
-        print("|---|---|---|---|---|---|---|---|---|")
+        print("|---|---|---|---|---|---|---|---|---|---|")
         for oid, e in d["objects"].items():
             name = oid.split("/")[-1] if oid != "all" else "**all**"
             top = " / ".join(_fmt2(e[f"top2_clear/{n}"]) for n in nets)
-            print(f"| {name} ({e['frames']}) | {_fmt2(e['region_auroc'])} | {_fmt2(e['steering_on_true'])} | "
+            print(f"| {name} ({e['frames']}) | {e['normal_error_deg']:.1f} / {_fmt2(e['normals_flipped'])} | "
+                  f"{_fmt2(e['region_auroc'])} | {_fmt2(e['steering_on_true'])} | "
                   f"{_fmt2(e['hand_contacts_on_true'])} | {_fmt2(e['clear_all'])} | {_fmt2(e['clear_gated'])} | "
                   f"{top} | {100 * e['camera_stable']:.0f} % | {100 * e['both_oracle_fed']:.0f} → "
                   f"{100 * e['both_camera']:.0f} % |")
