@@ -98,7 +98,8 @@ class CompleteConfig:
     view_normals: bool = opt(False, "learned, symmetry: completed points on the seen surface (within 3 mm of a "
                                     "view point) take the view's own normal there (PCA over the camera's "
                                     "points, facing the camera) instead of one fitted to the completed "
-                                    "cloud, which the net's points blur (docs/perception.md, 'Normals')",
+                                    "cloud, which the net's points blur; off by default: truer normals, not better picks "
+                                    "on held-out scenes (docs/perception.md)",
                              digest=False)
 
 
