@@ -33,6 +33,8 @@ every checked frame of ``reports/scenes/<completion>/table2.json`` it reruns ``i
 seed ``evaluate scenes`` used (so the same clouds, hands and candidates), maps them into the true
 object's frame, and prints per object: the completed cloud's normals (median angle to the true
 surface's normal at the closest mesh point, and the share pointing inwards, over 90 degrees off),
+the candidates planned off the object (share with a contact more than 3 mm from the true
+surface: of all, and of the two the first ``--nets`` net ranks first),
 the region predictor (AUROC of its probability on the
 completed cloud against "within 1 cm of the true region"; the share of the points that steered
 the hands lying on the true region), the predicted hands (share of their contact vertices, within
@@ -193,6 +195,22 @@ def normal_errors(rec, points: np.ndarray, normals: np.ndarray) -> dict:
     return {"normal_error_deg": float(np.median(angle)), "normals_flipped": float((angle > 90).mean())}
 
 
+def contacts_off_surface(rec, contacts: np.ndarray, true_from_frame: np.ndarray,
+                         tolerance_m: float = 0.003) -> np.ndarray:
+    """(m,) bool: a candidate has a contact (``contacts`` (m, 2, 3), inference frame) more than
+    ``tolerance_m`` from the true surface (exact distance to the object's mesh): a grasp
+    planned on a part of the completed cloud that is not where the object is."""
+    import trimesh
+
+    if not len(contacts):
+        return np.zeros(0, bool)
+    t = true_from_frame
+    pts = contacts.reshape(-1, 3) @ t[:3, :3].T + t[:3, 3]
+    mesh = trimesh.Trimesh(rec.vertices, rec.faces, process=False)
+    _, dist, _ = trimesh.proximity.closest_point(mesh, pts)
+    return (dist.reshape(-1, 2) > tolerance_m).any(axis=1)
+
+
 def camera_stages(run: Path, nets: list[str], completion: str = "learned", sets: list[str] | None = None) -> dict:
     """Per checked camera frame of ``evaluate scenes``: region, hands and candidates against the
     true region (see the module docstring); ``nets``: pruning nets ("shipped" or a path)."""
@@ -244,6 +262,9 @@ def camera_stages(run: Path, nets: list[str], completion: str = "learned", sets:
             row["clear_gated"] = float(clear[ranked].mean()) if len(ranked) else None
             pts = res.points @ t[:3, :3].T + t[:3, 3]
             row.update(normal_errors(rec, pts, res.normals @ t[:3, :3].T))
+            off = contacts_off_surface(rec, np.asarray(res.robot.contacts, np.float64), t)
+            row["contacts_off"] = float(off.mean()) if len(off) else None
+            row["contacts_off_top2"] = float(off[ranked[:2]].mean()) if len(ranked) else None
             if tree is None:
                 continue
             on = tree.query(pts)[0] < 0.01
@@ -265,7 +286,7 @@ def camera_stages(run: Path, nets: list[str], completion: str = "learned", sets:
         vals = [v for v in vals if v is not None]
         return float(np.mean(vals)) if vals else float("nan")
 
-    keys = ["normal_error_deg", "normals_flipped", "region_auroc", "steering_on_true", "hand_contacts_on_true",
+    keys = ["normal_error_deg", "normals_flipped", "contacts_off", "contacts_off_top2", "region_auroc", "steering_on_true", "hand_contacts_on_true",
             "clear_all", "clear_gated",
             *(f"top2_clear/{n}" for n in nets)]
     objects = {}
@@ -303,14 +324,16 @@ def main(argv: list[str] | None = None) -> int:
     if a.camera:
         nets = [n.strip() for n in a.nets.split(",") if n.strip()]
         d = camera_stages(a.run, nets, sets=a.sets)
-        print("| object (frames) | normal error (median °) / flipped | region AUROC | steering points on the true region | hand contacts on the "
+        print("| object (frames) | normal error (median °) / flipped | candidates with a contact > 3 mm off "
+              "the true surface: all / top 2 | region AUROC | steering points on the true region | hand contacts on the "
               "true region | candidates clear of it | gated clear | top 2 clear (" + " / ".join(nets)
               + ") | camera CoGrasp stable | both: oracle-fed → camera |")
-        print("|---|---|---|---|---|---|---|---|---|---|")
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
         for oid, e in d["objects"].items():
             name = oid.split("/")[-1] if oid != "all" else "**all**"
             top = " / ".join(_fmt2(e[f"top2_clear/{n}"]) for n in nets)
             print(f"| {name} ({e['frames']}) | {e['normal_error_deg']:.1f} / {_fmt2(e['normals_flipped'])} | "
+                  f"{_fmt2(e['contacts_off'])} / {_fmt2(e['contacts_off_top2'])} | "
                   f"{_fmt2(e['region_auroc'])} | {_fmt2(e['steering_on_true'])} | "
                   f"{_fmt2(e['hand_contacts_on_true'])} | {_fmt2(e['clear_all'])} | {_fmt2(e['clear_gated'])} | "
                   f"{top} | {100 * e['camera_stable']:.0f} % | {100 * e['both_oracle_fed']:.0f} → "
