@@ -188,7 +188,7 @@ def normal_errors(rec, points: np.ndarray, normals: np.ndarray) -> dict:
     normals more than 90 degrees off (pointing inwards)."""
     import trimesh
 
-    mesh = trimesh.Trimesh(rec.vertices, rec.faces, process=False)
+    mesh = rec.mesh
     _, _, tri = trimesh.proximity.closest_point(mesh, points)
     cos = np.einsum("ij,ij->i", normals / np.linalg.norm(normals, axis=1, keepdims=True), mesh.face_normals[tri])
     angle = np.degrees(np.arccos(np.clip(cos, -1, 1)))
@@ -206,8 +206,7 @@ def contacts_off_surface(rec, contacts: np.ndarray, true_from_frame: np.ndarray,
         return np.zeros(0, bool)
     t = true_from_frame
     pts = contacts.reshape(-1, 3) @ t[:3, :3].T + t[:3, 3]
-    mesh = trimesh.Trimesh(rec.vertices, rec.faces, process=False)
-    _, dist, _ = trimesh.proximity.closest_point(mesh, pts)
+    _, dist, _ = trimesh.proximity.closest_point(rec.mesh, pts)
     return (dist.reshape(-1, 2) > tolerance_m).any(axis=1)
 
 
