@@ -506,7 +506,12 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
     Raises DataError / ConfigError for bad input (one message per problem found first).
     """
     from cograsp.datagen.camera import backproject
-    from cograsp.datagen.completion import complete_partial, load_completion_net, transform
+    from cograsp.datagen.completion import (
+        complete_partial,
+        load_completion_net,
+        normals_kind,
+        transform,
+    )
     from cograsp.datagen.gripper import gripper_points, load_gripper
     from cograsp.datagen.hand_grasps import hand_point_ids, synthesize_hand_grasps
     from cograsp.datagen.hand_model import HandModel
@@ -647,7 +652,7 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
         "checkpoint": str(ckpt), "checkpoint_sha256": sha256_file(ckpt),
         "completion": "learned+view" if method == "learned" and c.merge_view else method,
         "completion_model": "" if net is None else str(net.path),
-        "normals": "pca+view" if c.view_normals and method != "partial" else "pca",
+        "normals": normals_kind(method, c.view_normals),
         "region_model": str(region_model.path), "region_threshold": float(threshold),
         "region_share": float(region.mean()),
         "table": {"method": table.method, "inliers": table.inliers,

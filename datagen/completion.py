@@ -46,6 +46,7 @@ from torch import nn
 from cograsp.errors import ConfigError, DataError
 
 METHODS = ("oracle", "partial", "symmetry", "learned")
+SEEN_NORMAL_METHODS = ("symmetry", "learned")  # completed clouds: their seen points' normals are fixed
 SCALE_M = 0.1  # constant normalisation scale: metres per normalised unit
 NORMAL_K = 16  # neighbours of a PCA normal
 SEEN_DISTANCE_M = 0.003  # a completed point this close to a view point lies on the seen surface
@@ -189,6 +190,13 @@ def face_camera(points: np.ndarray, normals: np.ndarray, seen: np.ndarray, camer
     flip = (d <= within) & (np.einsum("ni,ni->n", out, np.asarray(camera, np.float64) - p) < 0)
     out[flip] *= -1
     return out
+
+
+def normals_kind(method: str, seen_normals: bool) -> str:
+    """The ``normals`` attribute of a PC^c by ``method`` (docs/schema.md): mesh | pca | pca+view."""
+    if method == "oracle":
+        return "mesh"
+    return "pca+view" if seen_normals and method in SEEN_NORMAL_METHODS else "pca"
 
 
 def view_normals(points: np.ndarray, normals: np.ndarray, seen: np.ndarray, camera: np.ndarray,
@@ -445,20 +453,17 @@ def complete_partial(method: str, points_in_object: np.ndarray, world_from_objec
         normals = estimate_normals(pts, toward=camera_in_view)
     elif method == "symmetry":
         pts = thin(mirror_completion(p_view), n, rng)
-        normals = face_camera(pts, estimate_normals(pts), p_view, camera_in_view)
-        if seen_normals:
-            normals = view_normals(pts, normals, p_view, camera_in_view)
     elif method == "learned":
         if net is None:
             raise ConfigError("the learned completion needs a checkpoint (net=...)")
         pts = learned_completion(net, p_view, n, rng)
         if merge_view:
             pts = thin(np.concatenate([pts, thin(p_view, n, rng)]), n, rng)
-        normals = face_camera(pts, estimate_normals(pts), p_view, camera_in_view)
-        if seen_normals:
-            normals = view_normals(pts, normals, p_view, camera_in_view)
     else:
         raise ConfigError(f"unknown completion method {method!r} (known: {', '.join(METHODS)})")
+    if method in SEEN_NORMAL_METHODS:  # the seen surface's normals face the camera, or are the view's
+        seen_fix = view_normals if seen_normals else face_camera
+        normals = seen_fix(pts, estimate_normals(pts), p_view, camera_in_view)
     object_from_view = np.linalg.inv(view_from_object)
     pts_obj = transform(object_from_view, pts)
     normals_obj = normals @ object_from_view[:3, :3].T

@@ -195,7 +195,7 @@ def complete_stage(ctx: UnitContext) -> Product:
     if c.method == "oracle":
         points, normals = oracle_completion(rec, c.n_points, ctx.rng())
         return Product({"points": points, "normals": normals}, {**attrs, "normals": "mesh"})
-    from cograsp.datagen.completion import complete_partial, load_completion_net
+    from cograsp.datagen.completion import complete_partial, load_completion_net, normals_kind
     from cograsp.errors import DataError
 
     arrays, _ = ctx.read("views")
@@ -209,7 +209,7 @@ def complete_stage(ctx: UnitContext) -> Product:
         c.method, pts, arrays["world_from_object"], arrays["cameras/world_from_camera"][c.view],
         c.n_points, ctx.rng(), object_id=f"{ctx.unit} (view {c.view})", net=net,
         merge_view=c.merge_view, seen_normals=c.view_normals)
-    attrs.update(view=c.view, normals="pca+view" if c.view_normals and c.method != "partial" else "pca")
+    attrs.update(view=c.view, normals=normals_kind(c.method, c.view_normals))
     if net is not None:
         attrs.update(model=net.path, model_sha256=net.sha256)
     return Product({"points": points, "normals": normals}, attrs)
@@ -234,7 +234,11 @@ def complete_fingerprint(cfg: Config) -> str:
 
     c = cfg.complete
     out = model_fingerprint(c.model, "completion_net.pt") if c.method == "learned" else ""
-    return out + "+view_normals" if c.view_normals and c.method in ("learned", "symmetry") else out
+    if c.view_normals:  # (the import only then: it loads torch)
+        from cograsp.datagen.completion import SEEN_NORMAL_METHODS
+
+        out += "+view_normals" if c.method in SEEN_NORMAL_METHODS else ""
+    return out
 
 
 register(Stage(name="complete", kind="completion", sections=("complete",), reads=("object",),
