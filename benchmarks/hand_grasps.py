@@ -50,6 +50,12 @@ certified check (:func:`object_in_hand_certified`, ``hands.object_in_hand_check`
 ``DIR/<object>_<prior>.npz``; ``--metrics DIR`` prints the two-way and diversity columns for
 hands saved so, by another version of the synthesiser (before/after comparisons).
 
+``--off-region near,strict`` runs the prior-on synthesis once per mode of the off-region term
+(``hands.off_region``), interleaved object by object on the same seeds, so the two compare
+side by side in one run (the ``mode`` column; prior off has no region term and runs once):
+
+    python benchmarks/hand_grasps.py --no-off --off-region near,strict --ycb all --num 10
+
 Torch runs on one thread inside the synthesiser (``TORCH_THREADS``); medians come last.
 """
 
@@ -180,7 +186,8 @@ SWEEP_MAX_SAMPLES = 160_000
 SWEEP_CHUNK = 64  # hands measured together
 
 
-def sweep(model, recs: list[ObjectRecord], total: int, steps: int, batch: int, check: str = "samples") -> None:
+def sweep(model, recs: list[ObjectRecord], total: int, steps: int, batch: int, check: str = "samples",
+          off_region: str = "near") -> None:
     """The two-way depth of about ``total`` accepted hands over ``recs`` (module doc)."""
     from scipy.spatial import cKDTree
 
@@ -200,7 +207,8 @@ def sweep(model, recs: list[ObjectRecord], total: int, steps: int, batch: int, c
             model, rec.volume_vertices, rec.volume_faces, per,
             rng_for(0, rec.object_id, "hand-sweep"), render_vertices=rec.vertices,
             render_faces=rec.faces, region_mask=rec.region_mask, prior=True, steps=steps,
-            batch=batch, rounds=max(4, 8 * per // batch + 8), object_in_hand_check=check)
+            batch=batch, rounds=max(4, 8 * per // batch + 8), object_in_hand_check=check,
+            off_region=off_region)
         synth_s = time.perf_counter() - t0
         samples = object_samples(rec.volume_vertices, rec.volume_faces, np.random.default_rng(1),
                                  spacing=SWEEP_SPACING_M, max_samples=SWEEP_MAX_SAMPLES)
@@ -244,14 +252,20 @@ def main() -> None:
                         help="instead: the two-way depth of about this many hands over the objects")
     parser.add_argument("--object-in-hand-check", default="samples", choices=("samples", "dense"),
                         help="the synthesiser's object-in-hand check (hands.object_in_hand_check)")
+    parser.add_argument("--off-region", default="near",
+                        help="the off-region term(s), comma-separated: near, strict (hands.off_region); "
+                             "with two, each object runs under both, side by side (the sweep takes the first)")
     args = parser.parse_args()
+    modes = tuple(m for m in args.off_region.split(",") if m)
+    if not modes or set(modes) - {"near", "strict"}:
+        parser.error(f"--off-region: near and/or strict, got {args.off_region!r}")
     ycb_ids = "all" if args.ycb == "all" else tuple(i for i in args.ycb.split(",") if i)
     model = HandModel.default()
     bones = hand_bones(model)
     if args.sweep:
         with tempfile.TemporaryDirectory() as tmp:
             sweep(model, objects(Path(tmp), ycb_ids, not args.no_builtin), args.sweep,
-                  args.steps, args.batch, args.object_in_hand_check)
+                  args.steps, args.batch, args.object_in_hand_check, modes[0])
         return
     if args.metrics:
         print(f"{'object':28s} {'prior':5s} {'h-in-o':>6s} {'o-in-h':>6s} {'q std':>5s} "
@@ -268,7 +282,7 @@ def main() -> None:
                     print(f"{rec.object_id:28s} {'on' if prior else 'off':5s} {metrics_row(m)}")
         return
     header = (
-        f"{'object':28s} {'prior':5s} {'outcome':9s} {'kept':>4s} {'field':>6s} "
+        f"{'object':28s} {'prior':5s} {'mode':6s} {'outcome':9s} {'kept':>4s} {'field':>6s} "
         f"{'opt':>6s} {'meas':>5s} {'acc/s':>6s} {'reject':>6s} {'sdf q':>6s} "
         f"{'sdf f+b':>7s} {'region':>6s} {'contact':>7s} {'area':>5s} "
         f"{'h-in-o':>6s} {'o-in-h':>6s} {'q std':>5s} {'palm std':>8s} {'len std':>7s} "
@@ -278,7 +292,8 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for rec in objects(Path(tmp), ycb_ids, not args.no_builtin, decompose=True):
-            for prior in (True,) if args.no_off else (True, False):
+            runs = [(True, m) for m in modes] + ([] if args.no_off else [(False, "near")])
+            for prior, mode in runs:
                 hg = synthesize_hand_grasps(
                     model,
                     rec.volume_vertices,
@@ -293,6 +308,7 @@ def main() -> None:
                     batch=args.batch,
                     rounds=args.rounds,
                     object_in_hand_check=args.object_in_hand_check,
+                    off_region=mode,
                 )
                 s = hg.stats
                 work = s["optimise_s"] + s["measure_s"]
@@ -303,29 +319,35 @@ def main() -> None:
                 contact = contact_share(rec, hg.vertices) if hg.n_accepted else float("nan")
                 m = kept_metrics(model, rec, hg.vertices, hg.pose, hg.betas, hg.penetration_mm)
                 h = hold_columns(rec, hg.vertices, bones)
-                rows.append((prior, rate, reject, region, contact, m["o_in_h"], h["hold"],
+                rows.append(((prior, mode), rate, reject, region, contact, m["o_in_h"], h["hold"],
                              h["eject"], h["held"], h["n"]))
                 if args.save:
                     args.save.mkdir(parents=True, exist_ok=True)
-                    np.savez(args.save / f"{rec.object_id.replace('/', '_')}_{int(prior)}.npz",
+                    suffix = "" if mode == "near" else f"_{mode}"
+                    np.savez(args.save / f"{rec.object_id.replace('/', '_')}_{int(prior)}{suffix}.npz",
                              vertices=hg.vertices, pose=hg.pose, betas=hg.betas,
                              pen=hg.penetration_mm)
                 print(
-                    f"{rec.object_id:28s} {'on' if prior else 'off':5s} {hg.outcome:9s} "
+                    f"{rec.object_id:28s} {'on' if prior else 'off':5s} {mode if prior else '-':6s} "
+                    f"{hg.outcome:9s} "
                     f"{hg.n_accepted:4d} {s['field_s']:6.2f} {s['optimise_s']:6.2f} "
                     f"{s['measure_s']:5.2f} {rate:6.1f} {reject:6.2f} {s['sdf_query_s']:6.2f} "
                     f"{alone:7.2f} {region:6.2f} {contact:7.2f} {region_area(rec):5.2f} "
                     f"{metrics_row(m)} {h['hold']:5.2f} {h['eject']:5.2f} {h['hold_s']:6.2f}",
                     flush=True,
                 )
-    for prior in (True, False):
-        sel = [r for r in rows if r[0] == prior]
+    for key in dict.fromkeys(r[0] for r in rows):
+        sel = [r for r in rows if r[0] == key]
+        prior, mode = key
         if sel:
             med = np.nanmedian(np.array([r[1:] for r in sel]), axis=0)
+            shares = [r[4] for r in sel if np.isfinite(r[4])]
+            low = f"{min(shares):.2f}" if shares else "n/a"
             print(
-                f"{'median':28s} {'on' if prior else 'off':5s} acc/s {med[0]:.1f}  "
+                f"{'median':28s} {'on' if prior else 'off':5s} {mode if prior else '-':6s} "
+                f"acc/s {med[0]:.1f}  "
                 f"reject {med[1]:.2f}  region {med[2]:.2f} (pooled mean "
-                f"{np.mean([r[3] for r in sel]):.2f})  contact {med[3]:.2f}  o-in-h max "
+                f"{np.mean([r[3] for r in sel]):.2f})  contact {med[3]:.2f} (lowest {low})  o-in-h max "
                 f"{np.nanmax([r[5] for r in sel]):.1f} mm  hold {med[5]:.2f} (pooled "
                 f"{sum(r[8] for r in sel)}/{sum(r[9] for r in sel)} hands)  eject {med[6]:.2f}"
             )

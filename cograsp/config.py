@@ -150,6 +150,11 @@ class HandsConfig:
     betas_scale: float = opt(1.0, "hand shape variety: betas = scale x N(0, I) clipped to +-2 per hand "
                              "(0: every hand the model's mean shape)", low=0.0, high=10.0)
     min_contacts: int = opt(3, "acceptance: hand vertices within the contact distance of the surface", low=0)
+    off_region: str = opt("near", "with the prior, what the energy pushes off the region: near (palmar contacts "
+                                  "more than 10 mm from it) or strict (any hand vertex touching the object more "
+                                  "than 5 mm from it: contacts where people hold, ~0.7 of them on a mug's handle "
+                                  "against ~0.3, at a lower accept rate; docs/hand_grasps.md)",
+                          choices=("near", "strict"), digest=False)
     steps: int = opt(150, "optimisation steps per batch of hands", low=1, high=100_000)
     batch: int = opt(64, "hands optimised together (several rounds until n are accepted)", low=1, high=4096)
     rounds: int = opt(4, "optimisation rounds before reporting a shortfall", low=1, high=100)

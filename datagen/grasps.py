@@ -246,8 +246,16 @@ def hand_grasps_for(rec: ObjectRecord, cfg, n: int, rng, *, region_mask=None, mo
         **mesh_region, region_points=region_points, points=points, normals=normals,
         prior=cfg.prior, max_penetration_mm=cfg.max_penetration_mm,
         max_object_in_hand_mm=cfg.max_object_in_hand_mm, object_in_hand_check=cfg.object_in_hand_check,
-        min_contacts=cfg.min_contacts, betas_scale=cfg.betas_scale, steps=cfg.steps, batch=cfg.batch,
-        rounds=cfg.rounds)
+        min_contacts=cfg.min_contacts, betas_scale=cfg.betas_scale, off_region=cfg.off_region,
+        steps=cfg.steps, batch=cfg.batch, rounds=cfg.rounds)
+
+
+def hands_fingerprint(cfg) -> str | None:
+    """What the hands depend on beyond the ``hands`` section's digest: ``hands.off_region``
+    where it is not the default (a field left out of the digest, so adding it kept existing
+    runs' hands up to date; docs of ``opt(digest=False)``). Every stage whose output the hands
+    change folds it in: hand-grasps, select, check-scenes."""
+    return None if cfg.hands.off_region == "near" else f"off_region={cfg.hands.off_region}"
 
 
 def hands_stage(ctx: UnitContext) -> Product:
@@ -352,4 +360,5 @@ register(Stage(name="human-region", kind="region", sections=("region",), reads=(
                help="predicted human grasp region: where a person would hold the object (no annotation used)"))
 register(Stage(name="hand-grasps", kind="hands", sections=("hands",), reads=("object", "region"),
                compute="cograsp.datagen.grasps:hands_stage", reads_for="cograsp.datagen.grasps:hands_reads",
+               fingerprint="cograsp.datagen.grasps:hands_fingerprint",
                help="human (MANO-format) hand grasps, steered to the human grasp region (hands.region)"))

@@ -103,6 +103,13 @@ CONTACT_TARGET_MM = 1.0  # contact vertices are pulled to this field value (just
 SOFTMIN_TAU_MM = 1.5  # temperature of the soft-min over a group's vertices
 POSE_TAU_RAD2 = 0.05  # temperature of the soft-min over prototypes
 OUTSIDE_SLACK_MM = 10.0  # contacts up to this far from the region are not "outside"
+# the off-region term (prior on, a region to steer to): "near" penalises the palmar contact
+# candidates touching the surface more than OUTSIDE_SLACK_MM from the region (WEIGHTS
+# "outside"); "strict" every optimised hand vertex touching it outside the region, as far as
+# region_contact_share counts (REGION_DISTANCE_M), with the weight and touching scale below
+OFF_REGION_MODES = ("near", "strict")
+STRICT_OFF_REGION_WEIGHT = 0.3  # per vertex-touching-mm outside the region (chosen on seed-1
+STRICT_TOUCH_MM = 3.0  # built-ins, docs/hand_grasps.md); touching = exp(-|sdf| / this)
 PALMAR_COS = 0.2  # contact candidates: template normal within ~78 deg of the palm normal
 TIP_COS = 0.5  # ... or distal-segment vertices whose normal points distally
 
@@ -1345,8 +1352,10 @@ class _Problem:
         seeds: tuple[np.ndarray, np.ndarray],
         surface_samples: np.ndarray,
         object_samples: np.ndarray | None = None,
+        off_region: str = "near",
     ):
         self.model = model
+        self.off_region = off_region
         self.sdf = sdf
         self.device = device
         dt = model.dtype
@@ -1532,7 +1541,11 @@ def _energy(problem: _Problem, logits, r6, transl, use_region: bool, shaped=None
     pen = (depth + depth * depth).sum(dim=1)
     cand = sdf_mm[:, problem.cand_ids]  # (B, G, L)
     dist = (cand - CONTACT_TARGET_MM).abs()
-    if use_region:
+    strict = use_region and problem.off_region == "strict"
+    if strict:  # every optimised vertex's distance to the region, mm
+        reg_all = trilinear_torch(problem.rgrid, problem.rorigin, problem.region.pitch, verts) * 1e3
+        dist = dist + reg_all[:, problem.cand_ids]
+    elif use_region:
         reg = (
             trilinear_torch(
                 problem.rgrid,
@@ -1551,7 +1564,11 @@ def _energy(problem: _Problem, logits, r6, transl, use_region: bool, shaped=None
         a, b = _capsules_posed(problem, rots, trans, rot, transl)
         inner = torch.relu(_capsule_depth(held, a, b, problem.cap_r) * 1e3)
         total = total + WEIGHTS["object_in_hand"] * (inner + inner * inner).sum(dim=1)
-    if use_region:
+    if strict:  # any hand vertex touching the surface outside the region
+        touching = torch.exp(-sdf_mm.abs() / STRICT_TOUCH_MM)
+        off = (touching * torch.relu(reg_all - 1e3 * REGION_DISTANCE_M)).sum(dim=1)
+        total = total + STRICT_OFF_REGION_WEIGHT * off
+    elif use_region:
         touching = torch.exp(-cand.abs() / SOFTMIN_TAU_MM) * problem.cand_valid[None]
         outside = (touching * torch.relu(reg - OUTSIDE_SLACK_MM)).sum(dim=(1, 2))
         total = total + WEIGHTS["outside"] * outside
@@ -1698,6 +1715,7 @@ def synthesize_hand_grasps(
     object_in_hand_check: str = "samples",
     min_contacts: int = 3,
     betas_scale: float = 1.0,
+    off_region: str = "near",
     steps: int = 150,
     batch: int = 64,
     rounds: int = 4,
@@ -1733,6 +1751,10 @@ def synthesize_hand_grasps(
         that no object point lies deeper than the limit; mesh only, a cloud has no faces)
     betas_scale : hand shapes, ``betas = betas_scale * clip(N(0, I), +-2)`` per hand
         (:func:`sample_betas`; 0: every hand the model's mean shape)
+    off_region : with the prior and a region, what the energy penalises off it: "near" (the
+        palmar contact candidates touching the surface more than 10 mm from the region) or
+        "strict" (every optimised vertex touching it more than ``REGION_DISTANCE_M`` from the
+        region: contacts on the region, at a lower accept rate; docs/hand_grasps.md)
     steps, batch, rounds : Adam steps per batch, hands per batch, batches at most
     device : torch device
 
@@ -1755,6 +1777,8 @@ def synthesize_hand_grasps(
     if object_in_hand_check not in OBJECT_IN_HAND_CHECKS:
         problems.append(f"object_in_hand_check must be one of {', '.join(OBJECT_IN_HAND_CHECKS)}, "
                         f"got {object_in_hand_check!r}")
+    if off_region not in OFF_REGION_MODES:
+        problems.append(f"off_region must be one of {', '.join(OFF_REGION_MODES)}, got {off_region!r}")
     if not (np.isfinite(betas_scale) and betas_scale >= 0):
         problems.append(f"betas_scale must be a finite number >= 0, got {betas_scale}")
     cloud = points is not None or normals is not None
@@ -1832,7 +1856,8 @@ def synthesize_hand_grasps(
     dense = object_in_hand_check == "dense" and surface.mesh is not None
     stats["field_s"] += time.perf_counter() - t0
     problem = _Problem(
-        model, sdf, region_grid if use_region else None, device, seeds, samples, surface.samples
+        model, sdf, region_grid if use_region else None, device, seeds, samples, surface.samples,
+        off_region,
     )
     groups = vertex_groups(model)
     palm_ids = model.faces[model.palm_faces].reshape(-1).cpu().numpy()
@@ -1961,6 +1986,7 @@ def synthesize_hand_grasps(
         "min_contacts": int(min_contacts),
         "betas_scale": float(betas_scale),
         "betas_clip": BETA_CLIP,
+        "off_region": off_region,
         "steps": steps,
         "batch": batch,
         "rounds": rounds,
@@ -1974,6 +2000,10 @@ def synthesize_hand_grasps(
         "sdf_pitch_m": sdf.pitch,
         "hand_model": str("mano" if getattr(model, "is_official", False) else "cograsp_open_hand"),
     }
+    if off_region == "strict":
+        params["strict_off_region"] = {"weight": STRICT_OFF_REGION_WEIGHT,
+                                       "touch_mm": STRICT_TOUCH_MM,
+                                       "region_distance_mm": 1e3 * REGION_DISTANCE_M}
     if region_points is not None:  # (only then: mesh-region results stay as they were)
         params["region_points"] = int(len(region_points))
         params["region_radius_m"] = float(getattr(region_index, "radius", 0.0))

@@ -573,6 +573,45 @@ def test_invalid_parameters_raise(model, builtin_records):
         )
     with pytest.raises(ConfigError, match="need a volume mesh or a cloud"):
         synthesize_hand_grasps(model, None, None, 2, np.random.default_rng(0))
+    with pytest.raises(ConfigError, match="off_region must be one of near, strict"):
+        run(model, rec, off_region="far")
+
+
+def test_strict_off_region_puts_the_mugs_contacts_on_the_handle(runs, model, six):
+    """hands.off_region = "strict" penalises every hand vertex touching the object more than
+    5 mm from the region, not only palmar contacts 10 mm from it: on the two mugs, whose
+    handles are 5-8 % of the surface, most of the contact moves onto the handle (measured at
+    these settings: near 0.32 / 0.39, strict 0.71 / 0.79), and the hands stay valid."""
+    for name in MUGS:
+        rec = six[name]
+        near = runs[(name, True)]
+        strict = run(model, rec, off_region="strict", rounds=8)
+        assert strict.outcome == "ok", (name, strict.message)
+        assert strict.params["off_region"] == "strict" and near.params["off_region"] == "near"
+        args = (rec.vertices, rec.faces, rec.region_mask)
+        share_near = region_contact_share(*args, near.vertices)
+        share_strict = region_contact_share(*args, strict.vertices)
+        assert share_strict >= 0.55 and share_strict >= share_near + 0.2, (name, share_near, share_strict)
+        assert (region_touching(rec, strict.vertices) >= 3).mean() >= 0.8
+        assert exact_depth_mm(rec, strict.vertices).max() <= 5.0 + 1e-6
+        assert (strict.contact_vertices >= 3).all()
+
+
+def test_off_region_option_keeps_existing_hashes_and_marks_the_stages_that_read_it():
+    """hands.off_region is left out of the section digest (opt(digest=False)): the default
+    leaves every stage's hash as it was, and "strict" changes those that synthesise hands
+    (hand-grasps, select, check-scenes) through their fingerprints, and no other."""
+    from cograsp.config import build_config
+    from cograsp.stages import STAGES, config_hash, load_stages
+
+    load_stages()
+    near = build_config(preset="tiny")
+    strict = build_config(preset="tiny", sets=["hands.off_region=strict"])
+    assert near.hash_of("hands") == strict.hash_of("hands")
+    for name, stage in STAGES.items():
+        changes = name in ("hand-grasps", "select", "check-scenes")
+        assert (config_hash(near, stage) != config_hash(strict, stage)) == changes, name
+    assert '"off_region": "strict"' in strict.section_json("hands")  # recorded in the files
 
 
 @pytest.mark.slow

@@ -422,10 +422,15 @@ def run_net(run_root: Path, given: str | Path | None = None) -> Path:
 
 def select_fingerprint(cfg: Config) -> str:
     """The select stage's model fingerprint: the sha256 of the checkpoint file it loads, so a
-    retrained or updated net at the same path makes the selections stale."""
+    retrained or updated net at the same path makes the selections stale; and the hands'
+    settings outside their section's digest (:func:`~cograsp.datagen.grasps.hands_fingerprint`:
+    select synthesises its own hands)."""
+    from cograsp.datagen.grasps import hands_fingerprint
     from cograsp.stages import model_fingerprint
 
-    return model_fingerprint(str(resolve_checkpoint(cfg.select.checkpoint)), PRETRAINED)
+    net = model_fingerprint(str(resolve_checkpoint(cfg.select.checkpoint)), PRETRAINED)
+    hands = hands_fingerprint(cfg)
+    return net if hands is None else f"{net}+{hands}"
 
 
 def seen_objects(checkpoint: Path) -> set[str]:
