@@ -18,7 +18,9 @@ clock on this machine as it is (torch's default threads); run it on a quiet mach
 median hand, scoring and total seconds, the hands accepted in all, and the ratio of the
 medians to the first cap's: a comparison measured side by side in one run. ``--score-all``
 compares the same way the net scoring every candidate (``INFER_SCORE_ALL``, as datasets do)
-with scoring only the quality gate's (infer's default; the same ranking).
+with scoring only the quality gate's (infer's default; the same ranking). ``--region-models``
+compares the region predictors: the mesh one (``region_net.pt``, ``region.model`` set to it)
+against infer's default for a learned completion, the camera one (``region_net_camera.pt``).
 """
 
 from __future__ import annotations
@@ -52,9 +54,12 @@ def frames_of(scenes, args):
     return out
 
 
-def compare(scenes, args, ckpt, cfg, variants: list[tuple[str, dict[str, object]]]) -> None:
-    """Every frame once per variant (settings of :mod:`cograsp.infer`'s module constants), one
-    after the other per frame, side by side (module doc); the constants are restored after."""
+def compare(scenes, args, ckpt, cfg, variants: list[tuple[str, dict[str, object]]],
+            configs: dict[str, object] | None = None) -> None:
+    """Every frame once per variant (settings of :mod:`cograsp.infer`'s module constants, and
+    the variant's own config where ``configs`` names one), one after the other per frame, side
+    by side (module doc); the constants are restored after."""
+    configs = configs or {}
     frames = frames_of(scenes, args)
     if not frames:
         raise SystemExit("no object had enough visible pixels")
@@ -69,7 +74,8 @@ def compare(scenes, args, ckpt, cfg, variants: list[tuple[str, dict[str, object]
             for label, settings in variants:
                 for k in names:
                     setattr(infer_module, k, settings.get(k, saved[k]))
-                inf = infer_frame(frame, checkpoint=ckpt, cfg=cfg, n_hands=args.hands, seed=key)
+                inf = infer_frame(frame, checkpoint=ckpt, cfg=configs.get(label, cfg),
+                                  n_hands=args.hands, seed=key)
                 t = inf.timings
                 rows[label].append((t["hands_s"], t["score_s"], t["total_s"], int(inf.info["n_hands"])))
                 print(f"{scene.name} v{view} {oid:28s} {label:14s} hands {t['hands_s']:6.2f} s  "
@@ -100,6 +106,8 @@ def main() -> None:
     parser.add_argument("--hand-steps", default="", help="compare these caps on the hand steps, e.g. 150,80")
     parser.add_argument("--score-all", action="store_true",
                         help="compare scoring every candidate with scoring the quality gate's only")
+    parser.add_argument("--region-models", action="store_true",
+                        help="compare the mesh region predictor with the camera one (infer's default)")
     args = parser.parse_args()
     ckpt = args.checkpoint or shipped_checkpoint()
     scenes = sorted(p for p in (args.run / "scenes").iterdir() if (p / "scene.h5").is_file())
@@ -109,6 +117,14 @@ def main() -> None:
     if args.hand_steps:
         compare(scenes, args, ckpt, cfg, [(f"steps {c}", {"INFER_HAND_STEPS": int(c)})
                                           for c in args.hand_steps.split(",")])
+        return
+    if args.region_models:
+        from cograsp.training.affordance import shipped_model_path
+
+        mesh = build_config(explicit={"robot": {"num": args.robot_grasps},
+                                      "region": {"model": str(shipped_model_path("oracle"))}})
+        compare(scenes, args, ckpt, cfg, [("mesh region", {}), ("camera region", {})],
+                configs={"mesh region": mesh})
         return
     if args.score_all:
         compare(scenes, args, ckpt, cfg, [("score all", {"INFER_SCORE_ALL": True}),
