@@ -93,7 +93,10 @@ class CloudCollision:
             return ~hit
         frame_from_link = poses[:, None] @ self.gripper.link_transforms(openings)  # (m, L, 4, 4)
         for link, field in enumerate(self.links.fields):
-            t = frame_from_link[:, link]
+            alive = np.flatnonzero(~hit)  # a pose one link hits needs no other link's test
+            if len(alive) == 0:
+                break
+            t = frame_from_link[alive, link]
             centres = np.einsum("mij,j->mi", t[:, :3, :3], self.links.centres[link]) + t[:, :3, 3]
             # every (pose, cloud point) pair within the link's bounding sphere, as flat arrays
             pairs = cKDTree(centres).sparse_distance_matrix(
@@ -109,7 +112,7 @@ class CloudCollision:
             d = np.full(len(p_link), np.inf)
             d[inside_grid] = field.query(p_link[inside_grid])
             self.n_queries += int(inside_grid.sum())
-            hit[owner[d < self.margin]] = True
+            hit[alive[owner[d < self.margin]]] = True
         return ~hit
 
 
