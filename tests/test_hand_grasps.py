@@ -579,22 +579,23 @@ def test_invalid_parameters_raise(model, builtin_records):
 
 def test_strict_off_region_puts_the_mugs_contacts_on_the_handle(runs, model, six):
     """hands.off_region = "strict" penalises every hand vertex touching the object more than
-    5 mm from the region, not only palmar contacts 10 mm from it: on the two mugs, whose
-    handles are 5-8 % of the surface, most of the contact moves onto the handle (measured at
-    these settings: near 0.32 / 0.39, strict 0.71 / 0.79), and the hands stay valid."""
-    for name in MUGS:
-        rec = six[name]
-        near = runs[(name, True)]
-        strict = run(model, rec, off_region="strict", rounds=8)
-        assert strict.outcome == "ok", (name, strict.message)
-        assert strict.params["off_region"] == "strict" and near.params["off_region"] == "near"
-        args = (rec.vertices, rec.faces, rec.region_mask)
-        share_near = region_contact_share(*args, near.vertices)
-        share_strict = region_contact_share(*args, strict.vertices)
-        assert share_strict >= 0.55 and share_strict >= share_near + 0.2, (name, share_near, share_strict)
-        assert (region_touching(rec, strict.vertices) >= 3).mean() >= 0.8
-        assert exact_depth_mm(rec, strict.vertices).max() <= 5.0 + 1e-6
-        assert (strict.contact_vertices >= 3).all()
+    5 mm from the region, not only palmar contacts 10 mm from it: on the YCB mug, whose handle
+    is 5 % of the surface, most of the contact moves onto the handle (measured at these
+    settings: near 0.39, strict 0.79; builtin/mug-0 0.32 and 0.71, left to the benchmark for
+    time), and the hands stay valid."""
+    name = "ycb/025_mug"
+    rec = six[name]
+    near = runs[(name, True)]
+    strict = run(model, rec, off_region="strict", rounds=8)
+    assert strict.outcome == "ok", strict.message
+    assert strict.params["off_region"] == "strict" and near.params["off_region"] == "near"
+    args = (rec.vertices, rec.faces, rec.region_mask)
+    share_near = region_contact_share(*args, near.vertices)
+    share_strict = region_contact_share(*args, strict.vertices)
+    assert share_strict >= 0.6 and share_strict >= share_near + 0.2, (share_near, share_strict)
+    assert (region_touching(rec, strict.vertices) >= 3).mean() >= 0.8
+    assert exact_depth_mm(rec, strict.vertices).max() <= 5.0 + 1e-6
+    assert (strict.contact_vertices >= 3).all()
 
 
 def test_off_region_option_keeps_existing_hashes_and_marks_the_stages_that_read_it():
