@@ -72,6 +72,7 @@ import trimesh
 
 from cograsp.config import build_config
 from cograsp.datagen.hand_grasps import (
+    OFF_REGION_MODES,
     hand_interior_radii,
     object_in_hand,
     object_samples,
@@ -257,8 +258,8 @@ def main() -> None:
                              "with two, each object runs under both, side by side (the sweep takes the first)")
     args = parser.parse_args()
     modes = tuple(m for m in args.off_region.split(",") if m)
-    if not modes or set(modes) - {"near", "strict"}:
-        parser.error(f"--off-region: near and/or strict, got {args.off_region!r}")
+    if not modes or set(modes) - set(OFF_REGION_MODES):
+        parser.error(f"--off-region: any of {', '.join(OFF_REGION_MODES)}, got {args.off_region!r}")
     ycb_ids = "all" if args.ycb == "all" else tuple(i for i in args.ycb.split(",") if i)
     model = HandModel.default()
     bones = hand_bones(model)

@@ -113,7 +113,8 @@ def main() -> None:
     scenes = sorted(p for p in (args.run / "scenes").iterdir() if (p / "scene.h5").is_file())
     if not scenes:
         raise SystemExit(f"{args.run}: no rendered scenes (run the pipeline with render.scenes > 0)")
-    cfg = build_config(explicit={"robot": {"num": args.robot_grasps}})  # as `cograsp infer` does
+    explicit = {"robot": {"num": args.robot_grasps}}
+    cfg = build_config(explicit=explicit)  # as `cograsp infer` does
     if args.hand_steps:
         compare(scenes, args, ckpt, cfg, [(f"steps {c}", {"INFER_HAND_STEPS": int(c)})
                                           for c in args.hand_steps.split(",")])
@@ -121,8 +122,7 @@ def main() -> None:
     if args.region_models:
         from cograsp.training.affordance import shipped_model_path
 
-        mesh = build_config(explicit={"robot": {"num": args.robot_grasps},
-                                      "region": {"model": str(shipped_model_path("oracle"))}})
+        mesh = build_config(explicit={**explicit, "region": {"model": str(shipped_model_path("oracle"))}})
         compare(scenes, args, ckpt, cfg, [("mesh region", {}), ("camera region", {})],
                 configs={"mesh region": mesh})
         return

@@ -252,9 +252,10 @@ def hand_grasps_for(rec: ObjectRecord, cfg, n: int, rng, *, region_mask=None, mo
 
 def hands_fingerprint(cfg) -> str | None:
     """What the hands depend on beyond the ``hands`` section's digest: ``hands.off_region``
-    where it is not the default (a field left out of the digest, so adding it kept existing
-    runs' hands up to date; docs of ``opt(digest=False)``). Every stage whose output the hands
-    change folds it in: hand-grasps, select, check-scenes."""
+    where it is not "near", the term every run made before the option had (a field left out of
+    the digest, so adding it kept those runs' hands up to date; docs of ``opt(digest=False)``;
+    "near" stays unmarked even if the default changes, since that is what their files hold).
+    Every stage whose output the hands change folds it in: hand-grasps, select, check-scenes."""
     return None if cfg.hands.off_region == "near" else f"off_region={cfg.hands.off_region}"
 
 
