@@ -61,3 +61,26 @@ def ycb_catalog(tmp_path_factory, ycb_root):
     failures = import_ycb(cat, ycb_root, cfg, ids=["025_mug", "032_knife", "037_scissors", "003_cracker_box"])
     assert failures == {}
     return cat
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory):
+    """`cograsp pipeline --preset tiny` (serial), made once per session: tests/test_pipeline.py
+    reads it (and must not change it), tests/test_readme.py's tour resumes a copy of it."""
+    from typer.testing import CliRunner
+
+    from cograsp.cli import app
+    from cograsp.run import RunFolder
+
+    run = tmp_path_factory.mktemp("runs") / "tiny"
+    res = CliRunner().invoke(app, ["--quiet", "pipeline", "--preset", "tiny", "--out", str(run), "--executor", "serial"],
+                             catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    # the pipeline selects and checks what its selecting net never saw: with the shipped net
+    # (trained on other objects) every built-in of the run, not only the run's own test objects
+    from cograsp.training.stage import seen_objects, shipped_checkpoint
+
+    objects = RunFolder(run).units("object")
+    assert not set(objects) & seen_objects(shipped_checkpoint())
+    assert RunFolder(run).units("selection") == RunFolder(run).units("picks") == objects
+    return run

@@ -35,7 +35,8 @@ def _provenance(run, rel: str) -> dict:
     return json.loads(read_file(run / rel)[1]["provenance"])
 
 
-@pytest.mark.timeout(600)
+@pytest.mark.slow  # 51 s (it starts its own node); the default run checks the Ray pipeline on
+@pytest.mark.timeout(600)  # this module's node (test_pipeline_connects_to_a_cluster_...), 21 s
 def test_pipeline_on_ray_gives_the_serial_datasets(tmp_path_factory, tmp_path):
     """``cograsp pipeline --executor ray --workers 2`` as a user types it: the executor starts
     a local node with 2 CPUs, runs every object as a task, and shuts the node down after."""
@@ -122,7 +123,6 @@ def test_fail_fast_cancels_what_is_left(ray_node):
     assert ray.available_resources().get("CPU", 0) == 2
 
 
-@pytest.mark.slow  # 21 s; the default run checks the Ray pipeline on a local node
 @pytest.mark.timeout(300)
 def test_pipeline_connects_to_a_cluster_by_address_and_leaves_it_running(
     ray_node, tmp_path_factory, tmp_path

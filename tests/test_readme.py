@@ -4,7 +4,10 @@ The tour block of README.md is extracted and each line runs literally, in order,
 working folder (with ``../shared/ycb`` beside it, as in a clone), with two changes that keep
 the test short and say nothing about correctness: the first command that creates the YCB run
 gets ``--preset tiny``, and where the tour names the whole YCB mirror it gets three objects.
-Each command must exit 0, and at the end every file that the README's stage table names must
+One change saves a minute: the tour's ``cograsp pipeline --preset tiny --out runs/tiny`` finds a
+copy of the session's tiny run (tests/conftest.py ``tiny_run``: the same command, serial, which
+tests/test_pipeline.py checks from an empty folder) and resumes it, as a user rerunning the
+tour would; the lines after it use that run. Each command must exit 0, and at the end every file that the README's stage table names must
 exist for every object of the run. The recording ``cograsp view`` wrote is then read back
 with Rerun's own command-line tool.
 """
@@ -14,6 +17,7 @@ from __future__ import annotations
 import os
 import re
 import shlex
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -78,7 +82,7 @@ def test_tour_parsing_finds_every_stage():
 
 
 @pytest.fixture(scope="module")
-def tour(tmp_path_factory, ycb_root):
+def tour(tmp_path_factory, ycb_root, tiny_run):
     """Run the whole tour once in a folder laid out like a clone: work/ with ../shared/ycb."""
     base = tmp_path_factory.mktemp("tour")
     (base / "shared").mkdir()
@@ -92,6 +96,8 @@ def tour(tmp_path_factory, ycb_root):
     for line in tour_commands(README.read_text()):
         args = limited(shlex.split(line), made)
         keys = next((k for name, k in KEYS.items() if " ".join(args[1:3]) == name), None)
+        if args[1] == "pipeline" and args[args.index("--out") + 1] == "runs/tiny":
+            shutil.copytree(tiny_run, work / "runs" / "tiny")  # resumed: see the docstring
         res = subprocess.run([str(EXE), *args[1:]], cwd=work, env=env, capture_output=True,
                              text=True, timeout=900, input=keys,
                              stdin=None if keys is not None else subprocess.DEVNULL)
@@ -107,6 +113,8 @@ def test_every_tour_command_exits_0(tour):
         assert res.returncode == 0, (f"README tour: `{line}` (run as {shlex.join(args)}) exited "
                                      f"{res.returncode}:\n{res.stdout[-3000:]}\n{res.stderr[-3000:]}")
         assert "Traceback" not in res.stderr, f"`{line}`:\n{res.stderr[-3000:]}"
+        if args[1] == "pipeline" and "runs/tiny" in args:  # the copy resumed, nothing recomputed
+            assert "up to date" in res.stdout + res.stderr, res.stdout[-3000:]
     assert len(results) == len(tour_commands(README.read_text()))
 
 
