@@ -30,6 +30,8 @@ def inspect_path(path: Path) -> Report:
 
     load_stages()  # every stage module registers its file kinds
     path = Path(path)
+    if path.is_dir() and not (path / "manifest.json").is_file() and (path / SHARD_INDEX).is_file():
+        return inspect_shards(path)
     if path.is_dir():
         return inspect_run(path)
     if path.is_file():
@@ -45,14 +47,16 @@ def _summary_line(path: Path) -> str:
                          if isinstance(o, h5py.Dataset) else None)
             kind = f.attrs.get("kind", "?")
         return f"{kind}: " + ", ".join(parts)
-    except OSError as exc:
+    except (OSError, RuntimeError, KeyError) as exc:  # h5py's errors for bad bytes
         return f"unreadable: {exc}"
 
 
 def inspect_file(path: Path) -> Report:
     rep = Report(path)
     rep.problems += validate_file(path)
-    rep.lines.append(_summary_line(path))
+    summary = _summary_line(path)
+    if not summary.startswith("unreadable"):  # else the problem above says it, once
+        rep.lines.append(summary)
     if not rep.problems:
         with h5py.File(path, "r") as f:
             for key in ("schema", "stage", "object_id", "seed", "toolkit_version"):
@@ -62,6 +66,43 @@ def inspect_file(path: Path) -> Report:
                 occ = f["cloud/occluded"][()]
                 rep.lines.append(f"views: {len(occ)}, occluded: {int(occ.sum())}, "
                                  f"points: {len(f['cloud/points_in_camera'])}")
+    return rep
+
+
+SHARD_INDEX = "shards.json"  # cograsp.labelers.shards.INDEX_NAME (not imported: no torch here)
+
+
+def inspect_shards(folder: Path) -> Report:
+    """Validate a folder of training shards (``cograsp export shards``) against its
+    ``shards.json``: every listed shard present with its sha256 and valid; none unlisted."""
+    rep = Report(folder)
+    index = folder / SHARD_INDEX
+    try:
+        listing = json.loads(index.read_text())["shards"]
+        entries = {str(e["file"]): e for e in listing}
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        rep.problems.append(f"{index}: unreadable shard index ({exc})")
+        return rep
+    pairs = 0
+    for name, entry in sorted(entries.items()):
+        path = folder / name
+        if not path.is_file():
+            rep.problems.append(f"{path}: listed in {index} but missing")
+            continue
+        if sha256_file(path) != entry.get("sha256"):
+            rep.problems.append(f"{path}: sha256 differs from {index} (modified, truncated or "
+                                "corrupt since it was written); export the shards again")
+            continue
+        problems = validate_file(path)
+        rep.problems += problems
+        if not problems:
+            pairs += int(entry.get("n_pairs", 0))
+            rep.lines.append(f"{name}: {entry.get('n_pairs', '?')} pairs, "
+                             f"{len(entry.get('objects', []))} object(s)")
+    for path in sorted(folder.glob("shard-*.h5")):
+        if path.name not in entries:
+            rep.problems.append(f"{path}: not listed in {index} (from another export?)")
+    rep.lines.append(f"shards: {len(entries)}, pairs in the valid ones: {pairs}")
     return rep
 
 
@@ -108,7 +149,7 @@ def inspect_run(root: Path) -> Report:
             try:
                 with h5py.File(root / rel, "r") as f:
                     labels = f["label"][()]
-            except (OSError, KeyError):  # already reported as a problem above
+            except (OSError, RuntimeError, KeyError):  # already reported as a problem above
                 continue
             share = f"{labels.mean():.1%}" if labels.size else "n/a"
             rep.lines.append(f"label balance {entry.unit}: {int(labels.sum())}/{labels.size} positive ({share})")
@@ -140,6 +181,17 @@ def load_object(object_id: str, cfg: Config, catalog: Any, run: RunFolder | None
         from cograsp.datasets.catalog import build_builtin
 
         return build_builtin(object_id, cfg, catalog.cache_dir)
+    if not catalog.path(object_id).is_file():  # a typo or a short name: say what is there
+        import difflib
+
+        from cograsp.config import DEFAULT_BUILTIN
+
+        known = [*DEFAULT_BUILTIN, *catalog.ids()]
+        close = difflib.get_close_matches(object_id, known, n=3, cutoff=0.5) or [
+            k for k in known if object_id.lower() in k.lower()][:3]
+        if close:
+            raise DataError(f"{object_id}: no such object; did you mean {', '.join(close)}? "
+                            "(`cograsp objects list` shows every id)")
     return ObjectRecord.from_arrays(*catalog.load(object_id))
 
 

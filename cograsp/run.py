@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from cograsp.config import Config, from_toml_text, to_toml
-from cograsp.errors import DataError
+from cograsp.errors import DataError, SchemaError
 from cograsp.schema import SCHEMA, file_kind
 from cograsp.store import sha256_file
 
@@ -73,6 +73,54 @@ class Entry:
                                          "schema", "created")})
 
 
+_MANIFESTS: dict[tuple[str, int, int], dict[str, tuple[str, str]]] = {}
+_SHAS: dict[tuple[str, int, int, int], str] = {}
+
+
+def _recorded(manifest: Path) -> dict[str, tuple[str, str]]:
+    """rel path -> (sha256, stage) of a run manifest's files, cached by the manifest's state;
+    empty for a file of that name that is not a cograsp manifest."""
+    st = manifest.stat()
+    key = (str(manifest), st.st_mtime_ns, st.st_size)
+    if key not in _MANIFESTS:
+        try:
+            data = json.loads(manifest.read_text())
+            files = data["files"] if data.get("version") == MANIFEST_VERSION else {}
+            table = {rel: (str(e["sha256"]), str(e.get("stage", "?"))) for rel, e in files.items()}
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            table = {}  # not ours, or unreadable: inspect and the stages report a bad manifest
+        _MANIFESTS.clear()  # one run at a time is the usual case: keep the cache small
+        _MANIFESTS[key] = table
+    return _MANIFESTS[key]
+
+
+def check_recorded(path: Path) -> None:
+    """Refuse a run file (RUN/objects/... or RUN/scenes/...) that RUN/manifest.json records
+    with another sha256: changed or corrupted after its stage wrote it (bytes flipped in place
+    can leave an HDF5 file that still opens, with garbage in it). Files outside a run, or that
+    the manifest does not list, pass. Raises SchemaError naming the file, the manifest and the
+    stage that made it."""
+    path = Path(path).absolute()
+    folder = next((d for d in path.parents if d.name in ("objects", "scenes")
+                   and (d.parent / "manifest.json").is_file()), None)
+    if folder is None:
+        return
+    root = folder.parent
+    manifest = root / "manifest.json"
+    recorded = _recorded(manifest).get(path.relative_to(root).as_posix())
+    if recorded is None:
+        return
+    st = path.stat()
+    key = (str(path), st.st_ino, st.st_mtime_ns, st.st_size)
+    if key not in _SHAS:
+        _SHAS[key] = sha256_file(path)
+    if _SHAS[key] != recorded[0]:
+        raise SchemaError(
+            f"{path}: changed or corrupt since stage {recorded[1]} wrote it (its sha256 differs "
+            f"from the one in {manifest}); rerun the stage, e.g. `cograsp pipeline --out {root}` "
+            "or the stage's own command, and it is recomputed")
+
+
 class RunFolder:
     """A run folder on disk. ``root`` need not exist yet."""
 
@@ -82,6 +130,20 @@ class RunFolder:
         self.config_path = self.root / "config.toml"
         self._files: dict[str, Entry] | None = None
         self._failures: dict[str, dict[str, str]] = {}
+
+    @classmethod
+    def existing(cls, root: Path, make: str = "") -> RunFolder:
+        """The run folder at ``root`` for a command that only reads it: DataError when there
+        is no folder there, or one that no stage has written to (no manifest.json, no objects/);
+        ``make``: the command that would fill it (default: a render)."""
+        folder = cls(root)
+        if not folder.root.is_dir():
+            raise DataError(f"{folder.root}: no such run folder")
+        if not folder.manifest_path.is_file() and not (folder.root / "objects").is_dir():
+            make = make or f"cograsp render --run {folder.root}"
+            raise DataError(f"{folder.root}: not a run folder (no manifest.json): make one with "
+                            f"`cograsp pipeline --out {folder.root}` or a stage command such as `{make}`")
+        return folder
 
     # -- paths ---------------------------------------------------------------------------
     def object_dir(self, object_id: str) -> Path:

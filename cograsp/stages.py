@@ -341,7 +341,7 @@ def _record_finished(run: RunFolder, stage: Stage, task: Task, before: tuple[int
     if state is None or state == before:
         return
     try:
-        read_file(path, stage.kind)
+        read_file(path, stage.kind, verify=False)  # the manifest still holds the file it replaced
     except (CograspError, OSError) as exc:
         log.warning("%s: finished as the run was interrupted but does not read back (%s); "
                     "not recorded, the next run recomputes it", path, exc)

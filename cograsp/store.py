@@ -125,8 +125,11 @@ def check_version(path: Path, schema_attr: Any) -> None:
                           "use a cograsp release of the same major version")
 
 
-def read_file(path: Path, kind: str | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """All datasets and root attributes of one file, after checking its version and kind."""
+def read_file(path: Path, kind: str | None = None, *, verify: bool = True
+              ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """All datasets and root attributes of one file, after checking its version and kind and,
+    with ``verify``, that its run's manifest records this very file (:func:`check_recorded`:
+    the sha256; off only where a file is read back before it is recorded)."""
     path = Path(path)
     if not path.is_file():
         raise SchemaError(f"{path}: file not found")
@@ -142,8 +145,14 @@ def read_file(path: Path, kind: str | None = None) -> tuple[dict[str, np.ndarray
             f.visititems(lambda name, obj: arrays.__setitem__(name, obj[()])
                          if isinstance(obj, h5py.Dataset) else None)
             attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
-    except OSError as exc:
+    except SchemaError:
+        raise
+    except (OSError, RuntimeError, KeyError, ValueError) as exc:  # h5py's errors for bad bytes
         raise SchemaError(f"{path}: unreadable HDF5 file (truncated or corrupt?): {exc}") from None
+    if verify:
+        from cograsp.run import check_recorded
+
+        check_recorded(path)
     return arrays, attrs
 
 

@@ -43,7 +43,7 @@ import torch
 from torch.utils.data import Dataset
 
 from cograsp.errors import ConfigError, DataError, SchemaError
-from cograsp.run import RunFolder
+from cograsp.run import RunFolder, check_recorded
 from cograsp.seeds import rng_for
 from cograsp.store import check_version
 
@@ -96,6 +96,7 @@ def open_checked(path: Path, kind: str) -> h5py.File:
         file_kind = _text(f.attrs.get("kind", ""))
         if file_kind != kind:
             raise SchemaError(f"{path}: is a {file_kind!r} file, expected {kind!r}")
+        check_recorded(path)  # a run file changed since it was written is refused, not read
     except BaseException:
         f.close()
         raise
@@ -116,9 +117,12 @@ def _json_attr(f: h5py.File, name: str) -> Any:
 
 
 def _dataset(f: h5py.File, name: str, sel: Any = ()) -> np.ndarray:
-    if name not in f:
-        raise SchemaError(f"{f.filename}: missing dataset {name}")
-    return f[name][sel]
+    try:
+        if name not in f:
+            raise SchemaError(f"{f.filename}: missing dataset {name}")
+        return f[name][sel]
+    except (OSError, RuntimeError, KeyError) as exc:  # h5py's errors for corrupt bytes
+        raise SchemaError(f"{f.filename}: dataset {name} unreadable (corrupt file?): {exc}") from None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -148,6 +152,8 @@ def expand_sources(paths: Sequence[Path | str]) -> list[Source]:
             out.append(Source(p, "shard"))
         elif p.is_dir() and ((p / "manifest.json").is_file() or (p / "objects").is_dir()):
             out.append(Source(p, "run"))
+        elif p.is_dir() and (p / "shards.json").is_file():  # the export's listing decides
+            out += [Source(s, "shard") for s in _listed_shards(p)]
         elif p.is_dir() and sorted(p.glob(SHARD_GLOB)):
             out += [Source(s, "shard") for s in sorted(p.glob(SHARD_GLOB))]
         elif not p.exists():
@@ -160,6 +166,21 @@ def expand_sources(paths: Sequence[Path | str]) -> list[Source]:
     if not out:
         raise DataError("no sources given: pass run folders or shard files")
     return out
+
+
+def _listed_shards(folder: Path) -> list[Path]:
+    """The shards ``folder/shards.json`` lists, in order; DataError naming any that is missing
+    (a partial copy) or an unreadable listing. ``cograsp inspect FOLDER`` checks their sha256."""
+    index = folder / "shards.json"
+    try:
+        names = [str(e["file"]) for e in json.loads(index.read_text())["shards"]]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise DataError(f"{index}: unreadable shard index ({exc})") from None
+    missing = [n for n in names if not (folder / n).is_file()]
+    if missing:
+        raise DataError(f"{index} lists {len(missing)} shard(s) that are not in {folder}: "
+                        f"{', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''} (a partial copy?)")
+    return [folder / n for n in names]
 
 
 def run_label_units(root: Path) -> list[str]:

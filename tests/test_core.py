@@ -95,6 +95,27 @@ def test_store_roundtrip_and_schema_checks(tmp_path):
         read_file(p, "views")
 
 
+def test_a_run_file_is_read_only_as_its_manifest_records_it(tmp_path):
+    from cograsp.run import Entry
+
+    run = RunFolder(tmp_path / "run")
+    rel = "objects/fam/o-0/toy.h5"
+    sha = write_file(run.root / rel, "toy", {"values": np.arange(5.0)}, stage="toy", config_json="{}",
+                     seed=1, object_id="fam/o-0")
+    run.record(rel, Entry(unit="fam/o-0", stage="toy", kind="toy", sha256=sha, config_hash="h"))
+    assert read_file(run.root / rel, "toy")[0]["values"].sum() == 10.0
+    with h5py.File(run.root / rel, "r+") as f:  # still valid HDF5, another number inside
+        f["values"][0] = 100.0
+    with pytest.raises(SchemaError, match=r"toy.h5: changed or corrupt since stage toy wrote it"):
+        read_file(run.root / rel, "toy")
+    assert read_file(run.root / rel, "toy", verify=False)[0]["values"][0] == 100.0
+    # outside a run, or under a manifest.json that is not a run's, nothing is checked
+    other = tmp_path / "site" / "objects" / "x.h5"
+    write_file(other, "toy", {"values": np.arange(2.0)}, stage="toy", config_json="{}", seed=1, object_id="o")
+    (tmp_path / "site" / "manifest.json").write_text('{"name": "a web app"}')
+    assert len(read_file(other, "toy")[0]["values"]) == 2
+
+
 def test_store_refuses_other_major_version_and_truncation(tmp_path):
     p = tmp_path / "toy.h5"
     write_file(p, "toy", {"values": np.arange(3.0)}, stage="toy", config_json="{}", seed=1, object_id="o")

@@ -336,12 +336,21 @@ def test_pickled_dataset_carries_no_handles(shard_dir):
 
 # -- versions, reviews ---------------------------------------------------------------------
 def _tampered_copy(src: Path, dst: Path, kind: str, schema: str) -> Path:
+    """A copy of the run whose box-0 ``kind`` file says ``schema``, recorded as written so (as
+    a file another toolkit version wrote would be: its manifest entry has its sha256)."""
     import shutil
 
+    from cograsp.store import sha256_file
+
     shutil.copytree(src, dst)
-    path = RunFolder(dst).path("builtin/box-0", kind)
+    run = RunFolder(dst)
+    path = run.path("builtin/box-0", kind)
     with h5py.File(path, "r+") as f:
         f.attrs["schema"] = schema
+    rel = run.rel_path("builtin/box-0", kind)
+    entry = run.files[rel]
+    entry.sha256 = sha256_file(path)
+    run.record(rel, entry)
     return path
 
 
@@ -493,3 +502,34 @@ def test_cross_validation_folds_test_every_object_once():
         split_fold(_index_of(3), 0, 4, 0.2, rng=0)
     with pytest.raises(ConfigError):
         split_fold(index, 4, 4, rng=0)
+
+
+def test_inspect_checks_a_shard_folder_against_its_index(shard_dir, tmp_path):
+    import shutil
+
+    from cograsp.inspect import inspect_path
+
+    copy = tmp_path / "shards"
+    shutil.copytree(shard_dir, copy)
+    rep = inspect_path(copy)
+    assert rep.problems == [] and any("pairs" in line for line in rep.lines)
+    shard = sorted(copy.glob("shard-*.h5"))[0]
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # one flipped byte: the file may still open
+    shard.write_bytes(bytes(data))
+    assert any(f"{shard}: sha256 differs" in p for p in inspect_path(copy).problems)
+    shard.unlink()
+    assert any(f"{shard}: listed in" in p and "but missing" in p for p in inspect_path(copy).problems)
+
+
+def test_a_shard_folder_missing_a_listed_shard_names_it(shard_dir, tmp_path):
+    import shutil
+
+    from cograsp.labelers.reader import expand_sources
+
+    copy = tmp_path / "partial"
+    shutil.copytree(shard_dir, copy)
+    assert [s.path.name for s in expand_sources([copy])] == ["shard-00000.h5", "shard-00001.h5"]
+    (copy / "shard-00001.h5").unlink()
+    with pytest.raises(DataError, match=r"lists 1 shard\(s\) that are not in .*: shard-00001.h5"):
+        expand_sources([copy])

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from cograsp.errors import ConfigError, SelectorError
+from cograsp.errors import ConfigError, DataError, SelectorError
 from cograsp.records import ObjectRecord
 from cograsp.run import RunFolder
 from cograsp.store import read_file
@@ -620,3 +620,16 @@ def test_stream_logs_picks_and_training_curves(run, tmp_path):
     assert "/metrics/val/f1" not in data  # NaN metrics are left out, not drawn as gaps
     with pytest.raises(Exception, match="pick method"):
         rl.log_picks(None, "nobody", {}, None, failure_types=())
+
+
+def test_spawn_without_a_display_is_refused_at_once(monkeypatch):
+    from cograsp.viz.sink import headless, open_recording
+
+    monkeypatch.setattr("sys.platform", "linux")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert headless()
+    with pytest.raises(DataError, match="needs a display .* save:FILE"):
+        open_recording(parse_sink("spawn"))
+    monkeypatch.setenv("WAYLAND_DISPLAY", "wayland-0")
+    assert not headless()

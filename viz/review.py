@@ -34,6 +34,7 @@ counts such *stale* verdicts.
 from __future__ import annotations
 
 import codecs
+import logging
 import os
 import sqlite3
 import sys
@@ -54,6 +55,8 @@ from cograsp.labelers.reader import (
 )
 from cograsp.run import RunFolder
 from cograsp.store import read_file
+
+log = logging.getLogger(__name__)
 
 SCHEMA_VERSION = "1"  # of reviews.sqlite (meta table, key "schema_version")
 BUSY_TIMEOUT_S = 30.0  # how long a writer waits for another annotator's transaction
@@ -419,10 +422,15 @@ class _PairViewer:
             from cograsp.viz.sink import open_recording, parse_sink
 
             self.spec = parse_sink(self.option)
-            self.rec = open_recording(
-                self.spec,
-                blueprint=default_blueprint(timeline=REVIEW_TIMELINE, play_state="following"),
-            )
+            try:
+                self.rec = open_recording(
+                    self.spec,
+                    blueprint=default_blueprint(timeline=REVIEW_TIMELINE, play_state="following"),
+                )
+            except DataError as exc:  # no viewer here (no display, say): the review goes on
+                log.warning("review: no viewer (%s); judging from the text alone", exc)
+                self.option = None
+                return
             rl.log_world(self.rec)
         # The review timeline always moves forward, so a live viewer that follows the newest
         # data shows the current pair even after "back"; the pair timeline is its position.

@@ -2,7 +2,8 @@
 every stage can log to without waiting on a viewer.
 
 * ``spawn`` starts a detached Rerun viewer (the ``rerun`` executable of the ``rerun-sdk``
-  package) and streams to it over gRPC; it needs a display.
+  package) and streams to it over gRPC; it needs a display (on Linux with neither $DISPLAY
+  nor $WAYLAND_DISPLAY set it is refused at once rather than timing out).
 * ``connect`` streams to a running viewer at ``rerun+http://127.0.0.1:9876/proxy``;
   ``connect:HOST:PORT`` or ``connect:rerun+http://HOST:PORT/proxy`` elsewhere.
 * ``save:FILE`` writes an ``.rrd`` file (folders are created).
@@ -17,8 +18,10 @@ from __future__ import annotations
 
 import functools
 import logging
+import os
 import re
 import shutil
+import sys
 import threading
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -108,14 +111,20 @@ def open_recording(
     """
     rr_mod = require("rerun", extra="viz")
     rec = rr_mod.RecordingStream(APPLICATION_ID, recording_id=recording_id)
-    if spec.mode == "save":
+    if spec.mode == "save":  # written beside, renamed into place by close_recording
         path = Path(spec.target or "")
         path.parent.mkdir(parents=True, exist_ok=True)
-        rec.save(path, default_blueprint=blueprint)
+        part = path.with_name(path.name + ".part")
+        rec.save(part, default_blueprint=blueprint)
+        _SAVING[id(rec)] = (part, path)
         return rec
     if spec.mode == "connect":
         target = functools.partial(rec.connect_grpc, spec.target, default_blueprint=blueprint)
     elif spec.mode == "spawn":
+        if headless():
+            raise DataError("--rerun spawn needs a display for the viewer window and neither $DISPLAY "
+                            "nor $WAYLAND_DISPLAY is set; use --rerun save:FILE (open it later with "
+                            "`rerun FILE`) or --rerun connect:HOST:PORT to a viewer elsewhere")
         if shutil.which("rerun") is None:
             raise DataError(
                 "--rerun spawn: the `rerun` viewer executable is not on the PATH "
@@ -133,7 +142,15 @@ def open_recording(
     return rec
 
 
+def headless() -> bool:
+    """No display a viewer window could open on (Linux without $DISPLAY or $WAYLAND_DISPLAY;
+    other systems have one)."""
+    return sys.platform.startswith("linux") and not (
+        os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
 _CONNECTING: dict[int, threading.Thread] = {}  # recording -> thread still connecting it
+_SAVING: dict[int, tuple[Path, Path]] = {}  # recording -> (.part file being written, final path)
 
 
 def _connect(target: Any, what: str) -> None:
@@ -149,8 +166,10 @@ def connecting(rec: rr.RecordingStream) -> bool:
     return thread is not None and thread.is_alive()
 
 
-def close_recording(rec: rr.RecordingStream, spec: SinkSpec) -> None:
-    """Flush what was logged (a bounded wait for network sinks) and disconnect."""
+def close_recording(rec: rr.RecordingStream, spec: SinkSpec, failed: bool = False) -> None:
+    """Flush what was logged (a bounded wait for network sinks) and disconnect. A saved file
+    is written as FILE.part and renamed to FILE here; with ``failed`` (the logging raised) the
+    part is removed instead, so no half-written recording is left under the name asked for."""
     thread = _CONNECTING.pop(id(rec), None)
     if thread is not None:
         thread.join(FLUSH_TIMEOUT_S)
@@ -162,6 +181,13 @@ def close_recording(rec: rr.RecordingStream, spec: SinkSpec) -> None:
         # stage (the documented behaviour of a network sink).
         log.warning("--rerun %s: viewer did not receive everything (%s)", spec, exc)
     rec.disconnect()
+    saving = _SAVING.pop(id(rec), None)
+    if saving is not None:
+        part, path = saving
+        if failed:
+            part.unlink(missing_ok=True)
+        else:
+            os.replace(part, path)
 
 
 class RerunSink:
@@ -202,12 +228,12 @@ class RerunSink:
     def __enter__(self) -> RerunSink:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        self.close(failed=exc_type is not None)
 
-    def close(self) -> None:
+    def close(self, failed: bool = False) -> None:
         if self.recording is not None and self.spec is not None:
-            close_recording(self.recording, self.spec)
+            close_recording(self.recording, self.spec, failed=failed)
             self.recording = None
 
     # -- time ----------------------------------------------------------------------------

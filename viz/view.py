@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from cograsp.errors import ConfigError, DataError, SelectorError
+from cograsp.errors import ConfigError, DataError, SchemaError, SelectorError
 from cograsp.extras import require
 from cograsp.records import ObjectRecord
 from cograsp.run import RunFolder
@@ -144,7 +144,7 @@ class ObjectScene:
             version, say) is left out of the view with a warning, not fatal."""
             try:
                 return opt(kind)
-            except DataError as exc:
+            except (DataError, SchemaError) as exc:  # SchemaError: changed since recorded, say
                 log.warning("view: %s left out (%s)", folder.path(object_id, kind), exc)
                 return None
 
@@ -518,8 +518,10 @@ def view(
             steps[scene.object_id] = (step, len(rows))
             step += max(len(rows), 1)
             total += len(rows)
-    finally:
-        close_recording(rec, spec)
+    except BaseException:
+        close_recording(rec, spec, failed=True)  # no half-written .rrd under the name asked for
+        raise
+    close_recording(rec, spec)
     return ViewSummary(str(spec), tuple(ids), total, steps)
 
 
