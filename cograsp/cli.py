@@ -102,6 +102,7 @@ def _main(
 
 # -- shared options --------------------------------------------------------------------------
 RunOpt = Annotated[Path, typer.Option("--run", help="run folder to read and write (created if missing)")]
+ReadRunOpt = Annotated[Path, typer.Option("--run", help="run folder to read (it must exist)")]
 ObjectsOpt = Annotated[str | None, typer.Option(
     "--objects", help="object selector: ids, globs or categories, comma-separated "
                       "(e.g. 'builtin/*', 'ycb/025_mug,ycb/03*', 'tools'); default: the run's config")]
@@ -539,7 +540,7 @@ def label(
 @label_app.command("ablation")
 @handle_errors
 def label_ablation(
-    run: RunOpt, objects: ObjectsOpt = None,
+    run: ReadRunOpt, objects: ObjectsOpt = None,
     steps: Annotated[int, typer.Option("--steps", help="quantiles swept from 0.2 to 0.8 (13: steps of 0.05)")] = 13,
     out_dir: Annotated[Path | None, typer.Option("--out", help="folder for the CSV and PNG (default <run>/reports)")] = None,
 ) -> None:
@@ -547,7 +548,7 @@ def label_ablation(
     median) and count positive pairs; writes ablation.csv and ablation.png."""
     from cograsp.labelers.report import ablation_report
 
-    paths = ablation_report(RunFolder(run), objects, steps, out_dir)
+    paths = ablation_report(RunFolder.existing(run), objects, steps, out_dir)
     for p in paths:
         out.print(f"wrote {p}")
 
@@ -559,7 +560,7 @@ app.add_typer(export_app, name="export")
 def _export_mcap(run: Path, dest: Path, objects: str | None) -> None:
     from cograsp.labelers.mcap_export import export_mcap
 
-    folder = RunFolder(run)
+    folder = RunFolder.existing(run)
     ids = _run_objects(folder, objects, "labels")
     summary = export_mcap(folder.root, dest, objects=ids)
     if not _state["quiet"]:
@@ -611,7 +612,7 @@ def _run_checkpoint(run: Path, given: Path | None) -> Path:
 @export_app.command("mcap")
 @handle_errors
 def export_mcap_cmd(
-    run: RunOpt,
+    run: ReadRunOpt,
     dest: Annotated[Path, typer.Option("--out", help="MCAP file to write")],
     objects: ObjectsOpt = None,
 ) -> None:
@@ -663,7 +664,7 @@ def _train_progress(progress: Progress):
 @app.command()
 @handle_errors
 def train(
-    run: Annotated[Path, typer.Option("--run", help="labelled run folder (its config is used)")],
+    run: Annotated[Path, typer.Option("--run", help="labelled run folder (its config is used; it must exist)")],
     data: Annotated[list[Path] | None, typer.Option("--data", help="more labelled runs or shard files (repeatable)")] = None,
     out_dir: Annotated[Path | None, typer.Option("--out", help="folder for checkpoints and metrics (default <run>/training)")] = None,
     objects: ObjectsOpt = None, preset: PresetOpt = None, config: ConfigOpt = None, set_: SetOpt = None,
@@ -688,6 +689,7 @@ def train(
         from cograsp.viz.review import install_review_reader
 
         install_review_reader()
+    RunFolder.existing(run)  # never a new, empty folder with only a config in it
     cfg = _config(run, preset, config, set_, {"train": {"epochs": epochs, "split": split,
                                                          "max_pairs": max_pairs, "labels": labels}})
     RunFolder(run).save_config(cfg)
@@ -802,6 +804,11 @@ def infer(
         scene_frame,
     )
 
+    if out_dir.exists() and not out_dir.is_dir():
+        raise CograspError(f"--out {out_dir}: a file is there; name a folder for inference.h5 and grasps.json")
+    for name, value, low in (("--top", top, 0), ("--hands", hands, 1)):
+        if value < low:
+            raise CograspError(f"{name} must be at least {low}, got {value}")
     files = [depth, intrinsics, mask]
     if scene is not None:
         if any(f is not None for f in files):
@@ -821,7 +828,7 @@ def infer(
         except ValueError:
             raise CograspError(f"--instance {instance!r}: the id of the object in the mask, an integer") from None
         frame = CameraFrame(load_depth(depth), load_intrinsics(intrinsics),
-                            object_mask(load_mask(mask), key),
+                            object_mask(load_mask(mask), key, where=str(mask)),
                             None if camera_from_base is None else load_transform(camera_from_base),
                             source=f"{depth} (mask {mask}, instance {key if key is not None else 'non-zero'})")
     if checkpoint is None:
@@ -880,7 +887,7 @@ app.add_typer(evaluate_app, name="evaluate")
 @handle_errors
 def evaluate(
     ctx: typer.Context,
-    run: Annotated[Path | None, typer.Option("--run", help="run folder")] = None,
+    run: Annotated[Path | None, typer.Option("--run", help="run folder to read (it must exist)")] = None,
     checkpoint: Annotated[Path | None, typer.Option(
         "--checkpoint", help=".pt, folds.json or a run folder (its own training); default: the run's "
                              "folds.json when it has one, else the net its selections were made with (its config's "
@@ -903,7 +910,7 @@ def evaluate(
         raise CograspError("evaluate: --run DIR is required")
     from cograsp.training.stage import evaluate_run
 
-    folder = RunFolder(run)
+    folder = RunFolder.existing(run)
     cfg = _config(run, None, None, None, {})
     ckpt = _run_checkpoint(run, checkpoint)
     ids = [t.strip() for t in objects.split(",")] if objects else None
@@ -918,7 +925,7 @@ def evaluate(
 @evaluate_app.command("picks")
 @handle_errors
 def evaluate_picks(
-    run: RunOpt,
+    run: ReadRunOpt,
     objects: Annotated[str | None, typer.Option(
         "--objects", help="comma-separated object ids or globs to report (default: the checked test objects of "
                           "the run's training split or folds; every checked object when it has none)")] = None,
@@ -930,7 +937,7 @@ def evaluate_picks(
     from cograsp.labelers.check_stage import picks_report
     from cograsp.training.stage import refuse_seen
 
-    folder = RunFolder(run)
+    folder = RunFolder.existing(run)
     chosen = _report_objects(folder, objects)
     if chosen is None:
         chosen = _checked_test_objects(run, folder)
@@ -945,7 +952,8 @@ def evaluate_picks(
 @evaluate_app.command("scenes")
 @handle_errors
 def evaluate_scenes(
-    run: RunOpt, preset: PresetOpt = None, config: ConfigOpt = None, set_: SetOpt = None,
+    run: Annotated[Path, typer.Option("--run", help="run folder with rendered scenes (it must exist)")],
+    preset: PresetOpt = None, config: ConfigOpt = None, set_: SetOpt = None,
     force: ForceOpt = False, executor: ExecutorOpt = None,
     workers: WorkersOpt = None,
     completions: Annotated[str | None, typer.Option(
@@ -960,11 +968,12 @@ def evaluate_scenes(
     every object seen with enough points (depth and instance mask only: no mesh, no annotation),
     its grasps (CoGrasp's ranking, robot-centric, random) checked on the true object under the
     run's trials, beside the run's oracle-fed checks of the same objects. Needs rendered scenes
-    (render.scenes > 0) and `cograsp check`. Writes scenes/<id>/scene_picks.h5 and
-    <run>/reports/scenes/table2.md and .json (docs/perception.md)."""
+    (render.scenes > 0) and `cograsp check`. Writes scenes/<id>/scene_picks.h5,
+    <run>/reports/scenes/<completion>/table2.md and .json, and reports/scenes/summary.md and
+    .json beside them (docs/perception.md)."""
     from cograsp.labelers.scene_picks import check_scene_ids, scene_table2
 
-    folder = RunFolder(run)
+    folder = RunFolder.existing(run, make=f"cograsp render --run {run} --set render.scenes=2")
     if not folder.units("scene"):
         raise CograspError(f"{run}: no rendered scene; render some first (`cograsp render --run {run} "
                            "--set render.scenes=2`)")
@@ -1086,7 +1095,7 @@ def pipeline(
         "--rerun", help="stream every stage's output to Rerun: spawn | connect[:ADDR] | save:FILE")] = None,
     until: Annotated[str, typer.Option(
         "--until", help="last step: a data stage (render, robot-grasps, hand-grasps, label ...) for "
-                        "datagen only, or train, select, evaluate, check (default: everything)")] = "check",
+                        "datagen only, or train, select, evaluate, check (the default: the whole job)")] = "check",
 ) -> None:
     """The main job: every stage in order on the selected objects (default: the embedded
     built-in set), then a small pruning net, its selections, Table 1, pick checks and Table 2.
@@ -1117,6 +1126,23 @@ def pipeline(
         out.print(f"run written to [bold]{out_dir}[/]; validate it with `cograsp inspect {out_dir}`")
 
 
+def training_state(training: Path, labels_mtime: float, force: bool) -> str:
+    """What the main job does with the training folder of a run whose newest labels file was
+    written at ``labels_mtime``: "new" (no folder), "fresh" (its best.pt, or last.pt without
+    one, is newer than the labels: keep it, or resume it when it has fewer epochs than asked),
+    "empty" (a folder with no checkpoint: a training stopped in its first epoch; start over),
+    "stale" (its checkpoint predates the labels) or "forced" (``--force``)."""
+    if not training.exists():
+        return "new"
+    best, last = (training / "checkpoints" / name for name in ("best.pt", "last.pt"))
+    ref = best if best.is_file() else last
+    if not ref.is_file():
+        return "empty"
+    if force:
+        return "forced"
+    return "fresh" if ref.stat().st_mtime >= labels_mtime else "stale"
+
+
 def _pipeline_training(run: Path, objects: str | None, force: bool, steps: list[str]) -> None:
     """Train a small net on the run's labels (to show training), then select grasps with
     ``select.checkpoint`` (empty: the shipped pretrained net) for the objects that net never
@@ -1143,11 +1169,17 @@ def _pipeline_training(run: Path, objects: str | None, force: bool, steps: list[
     ckpt = training / "checkpoints" / "best.pt"
     newest = max(p.stat().st_mtime for p in labels)
     done = epochs_done(training / "checkpoints" / "last.pt")
-    fresh = not force and ckpt.is_file() and ckpt.stat().st_mtime >= newest
-    if not fresh and training.exists():  # trained on labels that changed since: keep it aside
+    state = training_state(training, newest, force)
+    fresh = state == "fresh"
+    if state == "empty":  # stopped in its first epoch: no checkpoint, nothing to resume or keep
+        shutil.rmtree(training)
+        console.print(f"{training} holds no checkpoint (the last training stopped in its first "
+                      "epoch): training from the start")
+    elif state in ("stale", "forced"):  # trained on other labels (or --force): keep it aside
         stale = run / f"training.stale-{time.strftime('%Y%m%d-%H%M%S')}"
         shutil.move(str(training), stale)
-        console.print(f"labels changed since the last training: moved it to {stale}")
+        why = "--force" if state == "forced" else "labels changed since the last training"
+        console.print(f"{why}: moved it to {stale}")
     resume = fresh and done < cfg.train.epochs  # an interrupted training of these labels
     if resume:
         console.print(f"resuming the training in {training} after epoch {done}")
@@ -1231,9 +1263,10 @@ def objects_list(
     from cograsp.datasets.catalog import Catalog, catalog_root
     from cograsp.inspect import object_rows
 
+    folder = RunFolder.existing(run) if run is not None else None
     cfg = _config(run, preset, None, None, {})
     cat = Catalog(catalog_root(catalog))
-    rows = object_rows(cfg, cat, RunFolder(run) if run else None)
+    rows = object_rows(cfg, cat, folder)
     table = Table(show_edge=False, pad_edge=False)
     for col in ("id", "category", "faces", "size (cm)", "volume", "parts", "region"):
         table.add_column(col, no_wrap=col in ("id", "size (cm)"), overflow="fold")
@@ -1266,7 +1299,7 @@ def objects_show(
 def import_ycb_cmd(
     from_dir: Annotated[Path, typer.Option("--from", help="folder in the official layout <id>_<name>/google_16k/textured.obj")],
     objects: Annotated[str | None, typer.Option("--objects", help="YCB ids to import, comma-separated (default: all found)")] = None,
-    units: Annotated[str | None, typer.Option("--units", help="units of the mesh files: m | cm | mm")] = None,
+    units: Annotated[str | None, typer.Option("--units", help="units of the mesh files: m | cm | mm (default: the config's objects.units, m)")] = None,
     catalog: CatalogOpt = None, force: ForceOpt = False, workers: WorkersOpt = None,
     executor: ExecutorOpt = None, config: ConfigOpt = None, set_: SetOpt = None,
 ) -> None:
@@ -1284,7 +1317,10 @@ def import_ycb_cmd(
     with _progress() as progress:
         task = progress.add_task("import ycb", total=0)
 
+        counts = {"total": 0}
+
         def on_start(total: int, skipped: int) -> None:
+            counts["total"] = total + skipped
             progress.update(task, total=total,
                             description="import ycb" + (f" ({skipped} up to date)" if skipped else ""))
 
@@ -1299,7 +1335,9 @@ def import_ycb_cmd(
         finally:
             ex.close()
     if failures:
-        raise CograspError(f"{len(failures)} object(s) failed to import; the others are in {cat.root}")
+        rest = (f"{counts['total'] - len(failures)} imported or up to date in {cat.root}"
+                if counts["total"] > len(failures) else "none was imported")
+        raise CograspError(f"{len(failures)} object(s) failed to import; {rest}")
     if not _state["quiet"]:
         out.print(f"catalogue {cat.root}: {len(cat.ids())} objects imported")
 

@@ -57,6 +57,7 @@ MAX_OBJECT_POINTS = 20_000  # partial-cloud points kept (a seeded random subset)
 MIN_OBJECT_POINTS = 32  # fewer masked pixels with depth than this: nothing to complete
 MAX_DEPTH_M = 10.0  # a median masked depth above this is not metres (likely millimetres)
 MIN_DEPTH_M = 0.05
+MAX_PNG_METRES = 10  # a 16-bit depth PNG whose largest value is at most this holds metres, not mm
 INFER_HAND_ROUNDS = 2  # hand synthesis rounds at most (hands.rounds is for datasets)
 INFER_HAND_STEPS = 80  # Adam steps per hand round at most (hands.steps, 150, is for datasets):
 # on the main job's 8 scene frames 80 steps accepted as many hands as 150 (19 vs 18 of 32)
@@ -90,6 +91,11 @@ def load_depth(path: str | Path) -> np.ndarray:
         image = _read_png(path)
         if image.dtype != np.uint16:
             raise DataError(f"{path}: a PNG depth must be 16-bit (millimetres), got {image.dtype}")
+        top = int(image.max()) if image.size else 0
+        if 0 < top <= MAX_PNG_METRES:  # metres rounded to integers: 0, 1, 2 ... mm in the file
+            raise DataError(f"{path}: the largest depth in this 16-bit PNG is {top} mm: a depth PNG holds "
+                            "millimetres (these look like metres rounded to integers); save millimetres, "
+                            "or metres as float in a .npy")
         return image.astype(np.float64) / 1000.0
     raise DataError(f"{path}: depth must be a 16-bit PNG (mm) or a .npy (m), got {path.suffix or 'no suffix'}")
 
@@ -204,16 +210,18 @@ def load_transform(source: str | Path | np.ndarray, name: str = "camera_from_bas
     return t
 
 
-def object_mask(mask: np.ndarray, instance: int | None) -> np.ndarray:
+def object_mask(mask: np.ndarray, instance: int | None, where: str = "the mask") -> np.ndarray:
     """(H, W) bool pixels of ``instance`` in an instance mask (``None``: every non-zero pixel
-    of a binary mask)."""
+    of a binary mask). ``where`` names the mask in errors (its file)."""
     mask = np.asarray(mask)
+    ids = np.unique(mask[mask > 0])
+    listed = f"{', '.join(map(str, ids[:8]))}{'...' if len(ids) > 8 else ''}"
     if instance is None:
-        ids = np.unique(mask[mask > 0])
         if len(ids) > 1:
-            raise DataError(f"the mask holds {len(ids)} instance ids ({', '.join(map(str, ids[:8]))}"
-                            f"{'...' if len(ids) > 8 else ''}): name one with --instance")
-        return mask > 0
+            raise DataError(f"{where} holds {len(ids)} instance ids ({listed}): name one with --instance")
+        return mask > 0  # an empty mask: check_inputs says so, after the image sizes
+    if len(ids) and int(instance) not in ids:
+        raise DataError(f"{where}: no pixel has instance id {int(instance)}; its ids are {listed}")
     return mask == int(instance)
 
 
@@ -232,8 +240,7 @@ def check_inputs(depth: np.ndarray, intrinsics, mask: np.ndarray) -> None:
         raise DataError(f"mask is {mask.shape[1]} x {mask.shape[0]} pixels but the depth is "
                         f"{depth.shape[1]} x {depth.shape[0]}")
     if not mask.any():
-        raise DataError("the instance mask is empty: no pixel belongs to the object "
-                        "(check --instance against the ids in the mask)")
+        raise DataError("the object's mask is empty: no pixel belongs to the object")
     if np.isnan(depth).any() or np.isinf(depth).any():
         raise DataError("depth holds NaN or inf; mark missing measurements with 0")
     if (depth < 0).any():
@@ -527,7 +534,10 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
     intrinsics = load_intrinsics(intrinsics) if isinstance(intrinsics, Mapping) else intrinsics
     depth = np.asarray(depth, np.float64)
     mask = np.asarray(mask, bool)
-    check_inputs(depth, intrinsics, mask)
+    try:
+        check_inputs(depth, intrinsics, mask)
+    except DataError as exc:  # name the files the frame came from
+        raise DataError(f"{source}: {exc}" if source else str(exc)) from None
     if n_hands < 1:
         raise ConfigError(f"n_hands must be >= 1, got {n_hands}")
     from cograsp.training.stage import shipped_checkpoint
@@ -535,6 +545,7 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
     ckpt = Path(checkpoint) if checkpoint is not None else shipped_checkpoint()
     if not ckpt.is_file():
         raise DataError(f"{ckpt}: pruning-net checkpoint not found (make one with `cograsp train`)")
+    model = load_model(ckpt)  # a bad checkpoint is refused before any work, not at the last step
     base = None if camera_from_base is None else load_transform(np.asarray(camera_from_base))
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x1AFE]))
     timings: dict[str, float] = {}
@@ -632,7 +643,6 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
         order = np.argsort(-np.asarray(robot.quality), kind="stable")
         ranking = order[eligible[order]]
     elif m:
-        model = load_model(ckpt)
         g = gripper_points(gripper, robot.poses, robot.openings, n=r.n_points).astype(np.float32)
         hp = np.asarray(hands.vertices)[:, hand_point_ids(hand_model, h.n_points)].astype(np.float32)
         eligible = quality_gate(robot.quality, cfg.select.quality_share)

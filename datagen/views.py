@@ -97,6 +97,7 @@ def _view_arrays(views, keys: list[int]) -> dict[str, np.ndarray]:
 
 def render_stage(ctx: UnitContext) -> Product:
     from cograsp.datagen.render import render_object_views
+    from cograsp.errors import DataError
 
     rec = ObjectRecord.from_arrays(*ctx.read("object"))
     r = ctx.cfg.render
@@ -107,6 +108,11 @@ def render_stage(ctx: UnitContext) -> Product:
             renderer=renderer, radius=(r.radius_min, r.radius_max),
             elevation_deg=(r.elevation_min_deg, r.elevation_max_deg),
             occlusion_threshold=r.occlusion_threshold)
+    if not np.asarray(views.clouds[1].visible_pixels).any():  # a camera that never sees it
+        raise DataError(
+            f"{rec.object_id}: the object is in none of the {r.n_views} rendered views (0 pixels in "
+            f"every one): check render.radius_min / radius_max (metres from the object, now "
+            f"{r.radius_min:g} / {r.radius_max:g}) and the image size ({r.width} x {r.height})")
     arrays = _view_arrays(views, [1])
     arrays["world_from_object"] = np.asarray(rec.world_from_object, np.float64)
     intr = views.intrinsics

@@ -139,6 +139,7 @@ def test_bad_meshes_are_named_and_the_rest_imports(ycb_root, tmp_path):
     assert "NaN" in out
     assert "903_plum_mm" in out and "--units mm" in out
     assert "Traceback" not in out
+    assert "4 object(s) failed to import; 1 imported or up to date in" in " ".join(out.split())
     cat = Catalog(cat_dir)
     assert cat.ids() == ["ycb/013_apple"]  # the good one landed, nothing half-written
     assert not list(cat_dir.rglob("*.tmp-*"))
@@ -150,6 +151,11 @@ def test_bad_meshes_are_named_and_the_rest_imports(ycb_root, tmp_path):
     assert res.exit_code == 0, res.output
     plum = ObjectRecord.from_arrays(*cat.load("ycb/903_plum_mm"))
     assert 0.03 < plum.extents.max() < 0.1
+
+
+def test_a_short_or_mistyped_id_gets_the_close_ones(tmp_path):
+    res = invoke("objects", "show", "banana", "--catalog", str(tmp_path / "cat"))
+    assert res.exit_code == 1 and "did you mean builtin/banana-0?" in res.output
 
 
 def test_wrong_layout_and_missing_folder(tmp_path):

@@ -98,6 +98,18 @@ def test_masks_load_from_png_and_one_instance_is_chosen(tmp_path):
     with pytest.raises(DataError, match="2 instance ids"):
         object_mask(mask, None)
     assert object_mask((ids == 1).astype(np.uint8), None).tolist() == (ids == 1).tolist()
+    with pytest.raises(DataError, match=r"m.png: no pixel has instance id 9; its ids are 1, 2"):
+        object_mask(mask, 9, where="m.png")
+    assert not object_mask(np.zeros_like(mask), None).any()  # check_inputs says it is empty
+
+
+def test_a_depth_png_holding_metres_is_refused(tmp_path):
+    metres = np.array([[0, 1, 1], [1, 2, 0]], np.uint16)  # 1-2 m rounded, stored as "mm"
+    Image.fromarray(metres).save(tmp_path / "d.png")
+    with pytest.raises(DataError, match=r"d.png: the largest depth .* is 2 mm: a depth PNG holds millimetres"):
+        load_depth(tmp_path / "d.png")
+    Image.fromarray(metres * 600).save(tmp_path / "mm.png")
+    assert load_depth(tmp_path / "mm.png").max() == pytest.approx(1.2)
 
 
 def test_intrinsics_name_every_missing_key(tmp_path):
@@ -150,6 +162,12 @@ def test_infer_refuses_missing_intrinsics_and_checkpoint(tmp_path):
         infer(depth, None, mask, checkpoint=tmp_path / "x.pt")
     with pytest.raises(DataError, match="checkpoint not found"):
         infer(depth, INTR, mask, checkpoint=tmp_path / "x.pt")
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(DataError, match="bad.pt: unreadable checkpoint") as err:  # before any step
+        infer(depth, INTR, mask, checkpoint=tmp_path / "bad.pt", progress=lambda step: pytest.fail(step))
+    assert "\n" not in str(err.value) and len(str(err.value)) < 400  # not torch's page of advice
+    with pytest.raises(DataError, match=r"^frame.png \(mask m.png\): the object's mask is empty"):
+        infer(depth, INTR, np.zeros_like(mask), checkpoint=tmp_path / "bad.pt", source="frame.png (mask m.png)")
 
 
 # -- the table and the object frame -------------------------------------------------------------
@@ -183,3 +201,19 @@ def test_no_table_is_found_in_a_wall_seen_edge_on_when_up_is_known():
     assert fit_table(wall, rng, up_in_camera=np.array([0.0, -1.0, 0.0])) is None
     assert fit_table(wall, rng) is not None  # without a hint the wall is the plane
     assert MAX_TILT_DEG < 90
+
+
+def test_the_command_refuses_a_file_for_out_and_bad_counts_before_any_work(tmp_path):
+    from typer.testing import CliRunner
+
+    from cograsp.cli import app
+
+    (tmp_path / "afile").write_text("x")
+    args = ["infer", "--depth", "d.png", "--intrinsics", "k.json", "--mask", "m.png"]  # never read
+    res = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "afile")])
+    assert res.exit_code == 1 and "a file is there" in res.output and "Traceback" not in res.output
+    res = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "o"), "--top", "-1"])
+    assert res.exit_code == 1 and "--top must be at least 0, got -1" in res.output
+    res = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "o"), "--hands", "0"])
+    assert res.exit_code == 1 and "--hands must be at least 1, got 0" in res.output
+    assert not (tmp_path / "o").exists()

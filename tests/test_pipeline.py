@@ -23,21 +23,6 @@ def invoke(*args: str):
     return runner.invoke(app, list(args), catch_exceptions=False)
 
 
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    run = tmp_path_factory.mktemp("runs") / "tiny"
-    res = invoke("--quiet", "pipeline", "--preset", "tiny", "--out", str(run), "--executor", "serial")
-    assert res.exit_code == 0, res.output
-    # the pipeline selects and checks what its selecting net never saw: with the shipped net
-    # (trained on other objects) every built-in of the run, not only the run's own test objects
-    from cograsp.training.stage import seen_objects, shipped_checkpoint
-
-    objects = RunFolder(run).units("object")
-    assert not set(objects) & seen_objects(shipped_checkpoint())
-    assert RunFolder(run).units("selection") == RunFolder(run).units("picks") == objects
-    return run
-
-
 def _selected_copy(tiny_run, dest):
     """A copy of the tiny run in which every object has a selection, as a user's
     `cograsp select --run` after the pipeline gives them."""
@@ -171,6 +156,9 @@ def test_bad_config_and_selector_fail_cleanly_and_change_nothing(tiny_run, tmp_p
     assert res.exit_code == 1 and "cograsp objects import ycb" in res.output
     res = invoke("render", "--run", str(tiny_run), "--set", "render.n_views=banana")
     assert res.exit_code == 1 and "expected an integer" in res.output
+    # millimetres for metres: refused before anything renders
+    res = invoke("render", "--run", str(tiny_run), "--set", "render.radius_min=450", "--set", "render.radius_max=700")
+    assert res.exit_code == 1 and "render.radius_min: 450" in res.output and "Traceback" not in res.output
     after = {p: p.read_bytes() for p in tiny_run.rglob("*") if p.is_file()}
     assert before == after
 
@@ -409,6 +397,34 @@ def test_ctrl_c_in_train_stops_at_a_batch_keeps_last_pt_and_resumes(tiny_run, tm
     best = re.search(r"\(epoch (\d+)\)", res.stdout)
     assert best and 1 <= int(best.group(1)) <= done + 1
     assert epochs_done(out / "checkpoints" / "last.pt") == done + 1
+
+
+def test_the_main_job_resumes_keeps_or_sets_aside_its_training_folder(tmp_path):
+    """A training killed in its first epoch (a folder, no checkpoint) starts over rather than
+    being reported as trained on other labels; a checkpoint newer than the labels is kept (and
+    resumed), an older one set aside."""
+    import os
+
+    from cograsp.cli import training_state
+
+    training = tmp_path / "training"
+    assert training_state(training, 100.0, False) == "new"
+    (training / "checkpoints").mkdir(parents=True)
+    (training / "split.json").write_text("{}")
+    assert training_state(training, 100.0, False) == "empty"
+    assert training_state(training, 100.0, True) == "empty"
+    last = training / "checkpoints" / "last.pt"
+    last.write_bytes(b"x")
+    os.utime(last, (200.0, 200.0))
+    assert training_state(training, 100.0, False) == "fresh"
+    assert training_state(training, 300.0, False) == "stale"
+    best = training / "checkpoints" / "best.pt"
+    best.write_bytes(b"x")
+    os.utime(best, (50.0, 50.0))  # best.pt decides when there is one
+    assert training_state(training, 100.0, False) == "stale"
+    os.utime(best, (150.0, 150.0))
+    assert training_state(training, 100.0, False) == "fresh"
+    assert training_state(training, 100.0, True) == "forced"
 
 
 def test_ctrl_c_in_the_pipeline_says_what_was_kept_and_how_to_resume(tmp_path):
@@ -769,3 +785,62 @@ def test_check_pose_sets_the_object_on_its_nearest_resting_face(tiny_run):
     assert abs(tilt - 12.0) < 1e-6
     assert np.allclose(pose[:3, :3].T @ [0, 0, 1], rest[:3, :3].T @ [0, 0, 1], atol=1e-9)
     assert np.allclose(pose[:2, 3], leaning[:2, 3]) and abs(lowest(pose)) < 1e-9
+
+
+def test_a_run_file_changed_in_place_is_refused_by_every_reader(tiny_run, tmp_path):
+    """Bytes changed inside a file can leave HDF5 that still opens with garbage in it (indices
+    of 1e16): every reader checks the file against the run's manifest and refuses it, naming
+    the file, before anything is written under the name asked for."""
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    labels = RunFolder(run).path("builtin/mug-0", "labels")
+    with h5py.File(labels, "r+") as f:
+        f["hand_index"][0] = 10**16
+    made = {"mcap": tmp_path / "x.mcap", "rrd": tmp_path / "x.rrd", "shards": tmp_path / "shards"}
+    for args in (["export", "mcap", "--run", str(run), "--out", str(made["mcap"])],
+                 ["label", "ablation", "--run", str(run), "--out", str(tmp_path / "ablation")],
+                 ["view", "--run", str(run), "--save", str(made["rrd"])],
+                 ["export", "shards", "--run", str(run), "--out", str(made["shards"])],
+                 ["inspect", str(labels)]):
+        res = invoke(*args)
+        text = " ".join(res.output.split())  # the console may wrap a long path
+        assert res.exit_code == 1, (args, res.output)
+        assert str(labels) in text.replace(" ", "") or str(labels) in text, (args, res.output)
+        assert "changed or corrupt since stage label wrote it" in text, (args, res.output)
+        assert "Traceback" not in res.output
+    assert not made["mcap"].exists() and not made["rrd"].exists()
+    assert not (tmp_path / "x.rrd.part").exists() and not list(made["shards"].glob("*.h5"))
+    assert not (tmp_path / "ablation" / "ablation.csv").exists()
+    # the stage rerun recomputes it and the readers take it again
+    res = invoke("label", "--run", str(run), "--objects", "builtin/mug-0")
+    assert res.exit_code == 0, res.output
+    assert invoke("label", "ablation", "--run", str(run), "--out", str(tmp_path / "ablation")).exit_code == 0
+
+
+def test_a_camera_that_never_sees_the_object_fails_its_render(tmp_path):
+    """Views with no pixel of the object (a camera far away on a tiny image, as when metres are
+    read for millimetres) fail that object's render with the settings to check, rather than
+    writing empty views that only a later stage trips on."""
+    run = tmp_path / "far"
+    res = invoke("render", "--run", str(run), "--objects", "builtin/mug-0", "--preset", "tiny",
+                 "--set", "render.width=16", "--set", "render.height=16",
+                 "--set", "render.radius_min=9", "--set", "render.radius_max=9.9")
+    text = " ".join(res.output.split())
+    assert res.exit_code == 1, res.output
+    assert "builtin/mug-0: the object is in none of the 2 rendered views" in text
+    assert "render.radius_min / radius_max" in text
+    assert not RunFolder(run).units("views")
+
+
+def test_reading_commands_say_when_the_run_folder_does_not_exist(tmp_path):
+    nope = tmp_path / "nope"
+    for args in (["evaluate", "--run", str(nope)], ["evaluate", "picks", "--run", str(nope)],
+                 ["evaluate", "scenes", "--run", str(nope)], ["label", "ablation", "--run", str(nope)],
+                 ["export", "mcap", "--run", str(nope), "--out", str(tmp_path / "x.mcap")],
+                 ["objects", "list", "--run", str(nope)], ["train", "--run", str(nope)]):
+        res = invoke(*args)
+        assert res.exit_code == 1 and "no such run folder" in res.output, (args, res.output)
+    assert not nope.exists()  # nothing made it
+    (tmp_path / "empty").mkdir()
+    res = invoke("evaluate", "picks", "--run", str(tmp_path / "empty"))
+    assert res.exit_code == 1 and "not a run folder (no manifest.json)" in " ".join(res.output.split())

@@ -419,7 +419,9 @@ def load_checkpoint(path: Path | str) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises several types for a bad file; reported once here
-        raise DataError(f"{path}: unreadable checkpoint ({exc})") from None
+        first = (str(exc).strip().splitlines() or [""])[0][:200]  # torch's advice runs for lines
+        raise DataError(f"{path}: unreadable checkpoint, not a file `cograsp train` wrote "
+                        f"({type(exc).__name__}: {first})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         got = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
         raise DataError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint (format {got!r})")
