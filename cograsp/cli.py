@@ -7,9 +7,11 @@ adds debug logs and the tracebacks of failed objects.
 from __future__ import annotations
 
 import functools
+import inspect as inspect_mod
 import json
 import logging
 import os
+import re
 import shlex
 import sys
 from collections.abc import Callable
@@ -1420,6 +1422,28 @@ def doctor() -> None:
 def version() -> None:
     """Print the toolkit version."""
     out.print(__version__)
+
+
+def _first_sentence(doc: str) -> str:
+    """The first sentence of a docstring's first paragraph, on one line (for command lists)."""
+    para = " ".join(inspect_mod.cleandoc(doc).split("\n\n", 1)[0].split())
+    match = re.search(r"[.!?](?=\s+[A-Z`(]|$)", para)
+    return para[: match.end()] if match else para
+
+
+def _short_helps(typer_app: typer.Typer) -> None:
+    """Give every command a one-line ``short_help`` (its docstring's first sentence) so the
+    command lists read as one line each; ``COMMAND --help`` still shows the whole docstring."""
+    for info in typer_app.registered_commands:
+        doc = info.help or (info.callback.__doc__ if info.callback else None)
+        if info.short_help is None and doc:
+            info.short_help = _first_sentence(doc)
+    for group in typer_app.registered_groups:
+        if group.typer_instance is not None:
+            _short_helps(group.typer_instance)
+
+
+_short_helps(app)
 
 
 def _close_rerun() -> None:

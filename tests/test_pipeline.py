@@ -844,3 +844,19 @@ def test_reading_commands_say_when_the_run_folder_does_not_exist(tmp_path):
     (tmp_path / "empty").mkdir()
     res = invoke("evaluate", "picks", "--run", str(tmp_path / "empty"))
     assert res.exit_code == 1 and "not a run folder (no manifest.json)" in " ".join(res.output.split())
+
+
+def test_command_lists_read_one_sentence_per_command():
+    """The command lists give each command its docstring's first sentence on one line (the
+    docstrings' own line breaks used to cut the lines mid-sentence); --help on a command gives
+    all of it."""
+    from cograsp.cli import _first_sentence
+
+    assert _first_sentence("Do this, e.g. that.\n    And more here.\n\n    Details.") == "Do this, e.g. that."
+    assert _first_sentence("No full stop\n    at all") == "No full stop at all"
+    res = invoke("--help")
+    assert res.exit_code == 0
+    text = " ".join(res.output.replace("│", " ").split())
+    assert "Print the toolkit version." in text and "Writes checkpoints" not in text
+    res = invoke("train", "--help")
+    assert "resume with --resume" in " ".join(res.output.split())
