@@ -29,7 +29,8 @@ unless ``--no-off``, off) and prints:
   of the object frame for 1 s each, the object's centre within 2 cm throughout); ``eject``:
   share of the kept hands whose initial overlap alone, with no gravity, pushes the object 2 cm
   away within 1 s (a diagnostic: unbalanced contact, not a missing grip); ``hold s``: seconds
-  of the hold test per hand;
+  of the hold test per hand; with ``--hold-friction 1,3`` also ``held@3``: the same hands held
+  with the hand's friction 3 (DexGraspNet's validator), counted beside the default's;
 - diversity of the kept hands: ``q std`` the mean over the 45 pose DoF of their standard
   deviation (rad), ``palm std`` the RMS distance of the palm centres from their mean (mm),
   ``len std`` the standard deviation of the hand length (wrist joint to middle fingertip of
@@ -109,21 +110,26 @@ def objects(tmp: Path, ycb_ids=YCB_IDS, builtin: bool = True, decompose: bool = 
     return out
 
 
-def hold_columns(rec: ObjectRecord, vertices: np.ndarray, bones: np.ndarray) -> dict:
-    """Hold rate, ejection share (no gravity) and seconds per hand of kept hands."""
+def hold_columns(rec: ObjectRecord, vertices: np.ndarray, bones: np.ndarray,
+                 frictions: tuple[float, ...] = (1.0,)) -> dict:
+    """Hold rate, ejection share (no gravity) and seconds per hand of kept hands, at the first
+    of ``frictions``; ``held@F``: hands held with the hand's friction F, for each of the others."""
     nan = float("nan")
     if len(vertices) == 0:
-        return {"hold": nan, "eject": nan, "hold_s": nan, "held": 0, "n": 0}
+        return {"hold": nan, "eject": nan, "hold_s": nan, "held": 0, "n": 0,
+                **{f"held@{f:g}": 0 for f in frictions[1:]}}
     from cograsp.datagen.hand_hold import hand_pieces
 
     sim_object = SimObject.from_record(rec)
-    res = hold_test(sim_object, vertices, bones)
+    res = hold_test(sim_object, vertices, bones, friction=frictions[0])
+    others = {f"held@{f:g}": int(hold_test(sim_object, vertices, bones, friction=f).held.sum())
+              for f in frictions[1:]}
     with HoldSim(sim_object) as sim:
         still = np.array([sim.run(hand_pieces(v, bones), directions=np.zeros((1, 3)))[0]
                           for v in np.asarray(vertices, np.float64)])
     return {"hold": res.rate, "eject": float(np.mean(still >= HOLD_MAX_DISPLACEMENT_M)),
             "hold_s": res.seconds / len(vertices), "held": int(res.held.sum()),
-            "n": len(vertices)}
+            "n": len(vertices), **others}
 
 
 def contact_share(rec: ObjectRecord, vertices: np.ndarray) -> float:
@@ -253,6 +259,9 @@ def main() -> None:
                         help="instead: the two-way depth of about this many hands over the objects")
     parser.add_argument("--object-in-hand-check", default="samples", choices=("samples", "dense"),
                         help="the synthesiser's object-in-hand check (hands.object_in_hand_check)")
+    parser.add_argument("--hold-friction", default="1",
+                        help="comma-separated hand frictions for the hold test: the first fills the hold "
+                             "columns, each other adds held@F (e.g. 1,3: DexGraspNet's validator uses 3)")
     parser.add_argument("--off-region", default="near",
                         help="the off-region term(s), comma-separated: near, strict (hands.off_region); "
                              "with two, each object runs under both, side by side (the sweep takes the first)")
@@ -261,6 +270,13 @@ def main() -> None:
     if not modes or set(modes) - set(OFF_REGION_MODES):
         parser.error(f"--off-region: any of {', '.join(OFF_REGION_MODES)}, got {args.off_region!r}")
     ycb_ids = "all" if args.ycb == "all" else tuple(i for i in args.ycb.split(",") if i)
+    try:
+        frictions = tuple(float(f) for f in args.hold_friction.split(",") if f.strip())
+    except ValueError:
+        parser.error(f"--hold-friction: comma-separated numbers, got {args.hold_friction!r}")
+    if not frictions or not all(0 <= f <= 10 for f in frictions):
+        parser.error(f"--hold-friction: numbers in [0, 10], got {args.hold_friction!r}")
+    extra = [f"held@{f:g}" for f in frictions[1:]]
     model = HandModel.default()
     bones = hand_bones(model)
     if args.sweep:
@@ -287,7 +303,7 @@ def main() -> None:
         f"{'opt':>6s} {'meas':>5s} {'acc/s':>6s} {'reject':>6s} {'sdf q':>6s} "
         f"{'sdf f+b':>7s} {'region':>6s} {'contact':>7s} {'area':>5s} "
         f"{'h-in-o':>6s} {'o-in-h':>6s} {'q std':>5s} {'palm std':>8s} {'len std':>7s} "
-        f"{'hold':>5s} {'eject':>5s} {'hold s':>6s}"
+        f"{'hold':>5s} {'eject':>5s} {'hold s':>6s}" + "".join(f" {k:>9s}" for k in extra)
     )
     print(header)
     rows = []
@@ -319,9 +335,9 @@ def main() -> None:
                 region = float(np.mean(hg.region_vertices >= 3)) if hg.n_accepted else 0.0
                 contact = contact_share(rec, hg.vertices) if hg.n_accepted else float("nan")
                 m = kept_metrics(model, rec, hg.vertices, hg.pose, hg.betas, hg.penetration_mm)
-                h = hold_columns(rec, hg.vertices, bones)
+                h = hold_columns(rec, hg.vertices, bones, frictions)
                 rows.append(((prior, mode), rate, reject, region, contact, m["o_in_h"], h["hold"],
-                             h["eject"], h["held"], h["n"]))
+                             h["eject"], h["held"], h["n"], *(h[k] for k in extra)))
                 if args.save:
                     args.save.mkdir(parents=True, exist_ok=True)
                     suffix = "" if mode == "near" else f"_{mode}"
@@ -334,7 +350,8 @@ def main() -> None:
                     f"{hg.n_accepted:4d} {s['field_s']:6.2f} {s['optimise_s']:6.2f} "
                     f"{s['measure_s']:5.2f} {rate:6.1f} {reject:6.2f} {s['sdf_query_s']:6.2f} "
                     f"{alone:7.2f} {region:6.2f} {contact:7.2f} {region_area(rec):5.2f} "
-                    f"{metrics_row(m)} {h['hold']:5.2f} {h['eject']:5.2f} {h['hold_s']:6.2f}",
+                    f"{metrics_row(m)} {h['hold']:5.2f} {h['eject']:5.2f} {h['hold_s']:6.2f}"
+                    + "".join(f" {h[k]:>4d}/{h['n']:<4d}" for k in extra),
                     flush=True,
                 )
     for key in dict.fromkeys(r[0] for r in rows):
@@ -351,6 +368,8 @@ def main() -> None:
                 f"{np.mean([r[3] for r in sel]):.2f})  contact {med[3]:.2f} (lowest {low})  o-in-h max "
                 f"{np.nanmax([r[5] for r in sel]):.1f} mm  hold {med[5]:.2f} (pooled "
                 f"{sum(r[8] for r in sel)}/{sum(r[9] for r in sel)} hands)  eject {med[6]:.2f}"
+                + "".join(f"  {k} {sum(r[10 + i] for r in sel)}/{sum(r[9] for r in sel)}"
+                          for i, k in enumerate(extra))
             )
 
 

@@ -254,9 +254,15 @@ def hands_fingerprint(cfg) -> str | None:
     """What the hands depend on beyond the ``hands`` section's digest: ``hands.off_region``
     where it is not "near", the term every run made before the option had (a field left out of
     the digest, so adding it kept those runs' hands up to date; docs of ``opt(digest=False)``;
-    "near" stays unmarked even if the default changes, since that is what their files hold).
-    Every stage whose output the hands change folds it in: hand-grasps, select, check-scenes."""
-    return None if cfg.hands.off_region == "near" else f"off_region={cfg.hands.off_region}"
+    "near" stays unmarked even if the default changes, since that is what their files hold),
+    and ``hands.hold_friction`` where a hold test runs with other than 1.0 (also out of the
+    digest). Every stage whose output the hands change folds it in: hand-grasps, select,
+    check-scenes."""
+    h = cfg.hands
+    marks = [] if h.off_region == "near" else [f"off_region={h.off_region}"]
+    if (h.hold_test or h.keep_held) and h.hold_friction != 1.0:  # the tested hands' held column
+        marks.append(f"hold_friction={h.hold_friction:g}")
+    return ";".join(marks) or None
 
 
 def hands_stage(ctx: UnitContext) -> Product:
@@ -309,7 +315,8 @@ def hands_stage(ctx: UnitContext) -> Product:
              "message": hands.message, "params": json.dumps(hands.params, default=float)}
     stats = {"timings": hands.stats}
     if cfg.hold_test or cfg.keep_held:
-        arrays, hold_attrs, stats["hold_s"] = hold_hands(rec, model, arrays, cfg.keep_held)
+        arrays, hold_attrs, stats["hold_s"] = hold_hands(rec, model, arrays, cfg.keep_held,
+                                                         friction=cfg.hold_friction)
         attrs.update(hold_attrs)
         if cfg.keep_held:
             n = int(hold_attrs["n_held"])
@@ -331,7 +338,7 @@ PER_HAND = ("pose", "betas", "global_orient", "transl", "vertices", "keypoints",
             "held")
 
 
-def hold_hands(rec: ObjectRecord, model, arrays: dict, keep_held: bool):
+def hold_hands(rec: ObjectRecord, model, arrays: dict, keep_held: bool, friction: float = 1.0):
     """The hold test (:func:`cograsp.datagen.hand_hold.hold_test`) of the hands in ``arrays``
     (hands.h5 datasets) around object ``rec``: returns the arrays with ``held`` added (only the
     held rows when ``keep_held``), the hold attributes (hold_rate and counts over the hands
@@ -339,7 +346,7 @@ def hold_hands(rec: ObjectRecord, model, arrays: dict, keep_held: bool):
     from cograsp.datagen.hand_hold import hand_bones, hold_test
     from cograsp.datagen.physics import SimObject
 
-    hold = hold_test(SimObject.from_record(rec), arrays["vertices"], hand_bones(model))
+    hold = hold_test(SimObject.from_record(rec), arrays["vertices"], hand_bones(model), friction=friction)
     arrays = {**arrays, "held": hold.held.astype(bool)}
     if keep_held:
         arrays = {k: (v[hold.held] if k in PER_HAND else v) for k, v in arrays.items()}

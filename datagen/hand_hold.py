@@ -14,6 +14,8 @@ For one object and its hands (object frame):
 2. **The object** is free with its collision hulls, mass, centre of mass and inertia
    (:class:`~cograsp.datagen.physics.SimObject`, the pick checks' body), lateral friction
    1.0 on object and hand (Bullet multiplies the two: 1.0), no spinning or rolling friction.
+   ``friction`` sets the hand's coefficient, so the product (DexGraspNet's validator uses 3.0
+   on hand and object) for comparisons with that protocol.
 3. **Six runs**, each from the same initial state (object at rest at its pose in the hand,
    the simulation's world frame = the object frame): gravity 9.81 m/s^2 along +x, -x, +y,
    -y, +z, -z of the object frame in turn, for HOLD_DURATION_S (1 s) at the pick checks'
@@ -90,7 +92,8 @@ class HoldResults:
 
 
 def hold_params(duration_s: float = HOLD_DURATION_S,
-                max_displacement_m: float = HOLD_MAX_DISPLACEMENT_M) -> dict:
+                max_displacement_m: float = HOLD_MAX_DISPLACEMENT_M,
+                friction: float = LATERAL_FRICTION) -> dict:
     """The hold test's settings as recorded with its results."""
     return {
         "duration_s": float(duration_s),
@@ -99,7 +102,7 @@ def hold_params(duration_s: float = HOLD_DURATION_S,
         "gravity": GRAVITY,
         "time_step_s": TIME_STEP_S,
         "solver_iterations": SOLVER_ITERATIONS,
-        "lateral_friction": LATERAL_FRICTION,
+        "lateral_friction": float(friction),  # hand x object (the object's is 1.0)
         "hand_stiffness": HAND_STIFFNESS,
         "hand_damping": HAND_DAMPING,
         "hand_pieces": "convex hull per skinning bone, not shrunk, fixed joints",
@@ -166,9 +169,11 @@ class HoldSim(BulletSession):
     :meth:`run` tests one hand (fixed pieces added, six runs, pieces removed).
 
     sim_object : SimObject (its collision hulls, mass, centre of mass, inertia)
+    friction : the hand pieces' lateral friction (Bullet multiplies it by the object's 1.0)
     """
 
-    def __init__(self, sim_object: SimObject) -> None:
+    def __init__(self, sim_object: SimObject, friction: float = LATERAL_FRICTION) -> None:
+        self.friction = float(friction)
         pybullet = require("pybullet", extra="sim")
         from pybullet_utils.bullet_client import BulletClient
 
@@ -192,7 +197,7 @@ class HoldSim(BulletSession):
             if shape < 0:
                 raise DataError("PyBullet could not build a convex piece of the hand")
             body = c.createMultiBody(0.0, shape)  # mass 0: fixed
-            c.changeDynamics(body, -1, lateralFriction=LATERAL_FRICTION, spinningFriction=0.0,
+            c.changeDynamics(body, -1, lateralFriction=self.friction, spinningFriction=0.0,
                              rollingFriction=0.0, frictionAnchor=0,
                              contactStiffness=HAND_STIFFNESS, contactDamping=HAND_DAMPING,
                              collisionMargin=0.0)  # the hull of the vertices, not 1 mm wider
@@ -241,6 +246,7 @@ def hold_test(
     bones: np.ndarray,
     duration_s: float = HOLD_DURATION_S,
     max_displacement_m: float = HOLD_MAX_DISPLACEMENT_M,
+    friction: float = LATERAL_FRICTION,
 ) -> HoldResults:
     """Hold test of hands ``hand_vertices`` (n, V, 3), object frame, metres, around
     ``sim_object`` (in its object frame); ``bones`` (V,) the skinning bone of every vertex
@@ -260,18 +266,20 @@ def hold_test(
         problems.append(f"duration_s must be > 0, got {duration_s}")
     if not max_displacement_m > 0:
         problems.append(f"max_displacement_m must be > 0, got {max_displacement_m}")
+    if not 0 <= friction <= 10:
+        problems.append(f"friction must be in [0, 10], got {friction}")
     if not isinstance(sim_object, SimObject):
         problems.append(f"sim_object must be a SimObject, got {type(sim_object).__name__}")
     if problems:
         raise ConfigError("hold_test: " + "; ".join(problems))
     disp = np.zeros((len(v), len(HOLD_DIRECTIONS)))
     if len(v):
-        with HoldSim(sim_object) as sim:
+        with HoldSim(sim_object, friction) as sim:
             for i, hand in enumerate(v):
                 disp[i] = sim.run(hand_pieces(hand, bones), duration_s, max_displacement_m)
     return HoldResults(
         held=held_rule(disp, max_displacement_m),
         displacement_mm=disp * 1e3,
         seconds=time.perf_counter() - t0,
-        params=hold_params(duration_s, max_displacement_m),
+        params=hold_params(duration_s, max_displacement_m, friction),
     )

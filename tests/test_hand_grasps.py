@@ -613,6 +613,14 @@ def test_off_region_option_keeps_existing_hashes_and_marks_the_stages_that_read_
         changes = name in ("hand-grasps", "select", "check-scenes")
         assert (config_hash(near, stage) != config_hash(strict, stage)) == changes, name
     assert '"off_region": "strict"' in strict.section_json("hands")  # recorded in the files
+    # hands.hold_friction (also out of the digest) matters only where a hold test runs
+    rough = build_config(preset="tiny", sets=["hands.hold_friction=3"])
+    tested = build_config(preset="tiny", sets=["hands.hold_test=true"])
+    tested_rough = build_config(preset="tiny", sets=["hands.hold_test=true", "hands.hold_friction=3"])
+    for name, stage in STAGES.items():
+        assert config_hash(near, stage) == config_hash(rough, stage), name
+        changes = name in ("hand-grasps", "select", "check-scenes")
+        assert (config_hash(tested, stage) != config_hash(tested_rough, stage)) == changes, name
 
 
 @pytest.mark.slow

@@ -69,6 +69,19 @@ def test_a_pinch_from_both_sides_holds_and_is_repeatable():
     assert np.array_equal(again.displacement_mm, res.displacement_mm)
 
 
+def test_friction_decides_a_light_pinch():
+    """A 0.2 mm squeeze from both sides presses too lightly for the 200 g cube at the default
+    friction (1.0: it slides out under gravity across the plates), holds at 3.0 (DexGraspNet's
+    validator), and nothing holds without friction; the coefficient is recorded."""
+    v, labels = pinch(0.0002)
+    default, rough, slick = (hold_test(BOX, v, labels, friction=f) for f in (1.0, 3.0, 0.0))
+    assert default.held.tolist() == [False] and (default.displacement_mm[0, 2:] >= 20).all()
+    assert rough.held.tolist() == [True] and slick.held.tolist() == [False]
+    assert (default.params["lateral_friction"], rough.params["lateral_friction"]) == (1.0, 3.0)
+    with pytest.raises(ConfigError, match="friction must be in"):
+        hold_test(BOX, v, labels, friction=-1.0)
+
+
 def test_the_same_hand_off_the_object_fails():
     v, labels = pinch(0.001, shift=(0.0, 0.0, 0.05))  # 5 cm up: both plates clear of the box
     res = hold_test(BOX, v, labels)
