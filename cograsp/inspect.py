@@ -15,7 +15,7 @@ from cograsp.config import Config
 from cograsp.errors import DataError, SchemaError
 from cograsp.records import ObjectRecord
 from cograsp.run import RunFolder
-from cograsp.store import sha256_file, validate_file
+from cograsp.store import SHARD_GLOB, SHARD_INDEX, read_shard_index, sha256_file, validate_file
 
 
 @dataclass
@@ -69,19 +69,15 @@ def inspect_file(path: Path) -> Report:
     return rep
 
 
-SHARD_INDEX = "shards.json"  # cograsp.labelers.shards.INDEX_NAME (not imported: no torch here)
-
-
 def inspect_shards(folder: Path) -> Report:
     """Validate a folder of training shards (``cograsp export shards``) against its
     ``shards.json``: every listed shard present with its sha256 and valid; none unlisted."""
     rep = Report(folder)
     index = folder / SHARD_INDEX
     try:
-        listing = json.loads(index.read_text())["shards"]
-        entries = {str(e["file"]): e for e in listing}
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        rep.problems.append(f"{index}: unreadable shard index ({exc})")
+        entries = {e["file"]: e for e in read_shard_index(folder)}
+    except DataError as exc:
+        rep.problems.append(str(exc))
         return rep
     pairs = 0
     for name, entry in sorted(entries.items()):
@@ -99,7 +95,7 @@ def inspect_shards(folder: Path) -> Report:
             pairs += int(entry.get("n_pairs", 0))
             rep.lines.append(f"{name}: {entry.get('n_pairs', '?')} pairs, "
                              f"{len(entry.get('objects', []))} object(s)")
-    for path in sorted(folder.glob("shard-*.h5")):
+    for path in sorted(folder.glob(SHARD_GLOB)):
         if path.name not in entries:
             rep.problems.append(f"{path}: not listed in {index} (from another export?)")
     rep.lines.append(f"shards: {len(entries)}, pairs in the valid ones: {pairs}")
@@ -136,7 +132,7 @@ def inspect_run(root: Path) -> Report:
             rep.problems.append(f"{path}: sha256 differs from the manifest (modified, truncated or "
                                 "tampered); rerun the stage to recompute it")
             continue
-        rep.problems += validate_file(path)
+        rep.problems += validate_file(path, verify=False)  # just compared with the manifest
     # files the manifest does not know (interrupted writes leave only *.tmp-* names)
     known = {root / rel for rel in files}
     for p in sorted(root.rglob("*.h5")):

@@ -73,52 +73,29 @@ class Entry:
                                          "schema", "created")})
 
 
-_MANIFESTS: dict[tuple[str, int, int], dict[str, tuple[str, str]]] = {}
-_SHAS: dict[tuple[str, int, int, int], str] = {}
-
-
-def _recorded(manifest: Path) -> dict[str, tuple[str, str]]:
-    """rel path -> (sha256, stage) of a run manifest's files, cached by the manifest's state;
-    empty for a file of that name that is not a cograsp manifest."""
-    st = manifest.stat()
-    key = (str(manifest), st.st_mtime_ns, st.st_size)
-    if key not in _MANIFESTS:
-        try:
-            data = json.loads(manifest.read_text())
-            files = data["files"] if data.get("version") == MANIFEST_VERSION else {}
-            table = {rel: (str(e["sha256"]), str(e.get("stage", "?"))) for rel, e in files.items()}
-        except (OSError, ValueError, KeyError, TypeError, AttributeError):
-            table = {}  # not ours, or unreadable: inspect and the stages report a bad manifest
-        _MANIFESTS.clear()  # one run at a time is the usual case: keep the cache small
-        _MANIFESTS[key] = table
-    return _MANIFESTS[key]
-
-
 def check_recorded(path: Path) -> None:
     """Refuse a run file (RUN/objects/... or RUN/scenes/...) that RUN/manifest.json records
     with another sha256: changed or corrupted after its stage wrote it (bytes flipped in place
-    can leave an HDF5 file that still opens, with garbage in it). Files outside a run, or that
-    the manifest does not list, pass. Raises SchemaError naming the file, the manifest and the
-    stage that made it."""
+    can leave an HDF5 file that still opens, with garbage in it). Files outside a run, under a
+    manifest.json that is not a run's (or is unreadable: inspect and the stages report that),
+    or that the manifest does not list, pass. Raises SchemaError naming the file, the manifest
+    and the stage that made it."""
     path = Path(path).absolute()
     folder = next((d for d in path.parents if d.name in ("objects", "scenes")
                    and (d.parent / "manifest.json").is_file()), None)
     if folder is None:
         return
-    root = folder.parent
-    manifest = root / "manifest.json"
-    recorded = _recorded(manifest).get(path.relative_to(root).as_posix())
-    if recorded is None:
+    run = RunFolder(folder.parent)
+    rel = path.relative_to(run.root).as_posix()
+    try:
+        entry = run.files.get(rel)
+    except DataError:
         return
-    st = path.stat()
-    key = (str(path), st.st_ino, st.st_mtime_ns, st.st_size)
-    if key not in _SHAS:
-        _SHAS[key] = sha256_file(path)
-    if _SHAS[key] != recorded[0]:
+    if entry is not None and run.verified_sha(rel) is None:
         raise SchemaError(
-            f"{path}: changed or corrupt since stage {recorded[1]} wrote it (its sha256 differs "
-            f"from the one in {manifest}); rerun the stage, e.g. `cograsp pipeline --out {root}` "
-            "or the stage's own command, and it is recomputed")
+            f"{path}: changed or corrupt since stage {entry.stage} wrote it (its sha256 differs "
+            f"from the one in {run.manifest_path}); rerun the stage, e.g. `cograsp pipeline --out "
+            f"{run.root}` or the stage's own command, and it is recomputed")
 
 
 class RunFolder:

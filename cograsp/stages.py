@@ -134,7 +134,9 @@ class UnitContext:
         return rng_for(self.cfg.run.seed, self.unit, self.stage + (f"/{salt}" if salt else ""))
 
     def read(self, kind: str, unit: str | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        return read_file(self.run.path(unit or self.unit, kind), kind)
+        # verify=False: the planner compared every input with the manifest (task.inputs holds
+        # their sha256) just before this task; hashing them again in the worker is work twice
+        return read_file(self.run.path(unit or self.unit, kind), kind, verify=False)
 
 
 def config_hash(cfg: Config, stage: Stage, members: tuple[str, ...] = ()) -> str:

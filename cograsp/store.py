@@ -20,7 +20,7 @@ import h5py
 import numpy as np
 
 from cograsp import __version__
-from cograsp.errors import SchemaError
+from cograsp.errors import DataError, SchemaError
 from cograsp.schema import SCHEMA, SCHEMA_MAJOR, FileKind, file_kind
 
 COMPRESSION = {"compression": "gzip", "compression_opts": 4, "shuffle": True}
@@ -111,6 +111,23 @@ def write_file(path: Path, kind: str, arrays: Mapping[str, np.ndarray], *, stage
     return digest
 
 
+SHARD_GLOB = "shard-*.h5"  # shard file names inside an export folder (cograsp export shards)
+SHARD_INDEX = "shards.json"  # beside them: each shard's file name, sha256, objects and pairs
+
+
+def read_shard_index(folder: Path) -> list[dict[str, Any]]:
+    """The entries of ``folder/shards.json`` in order (``file``, ``sha256``, ``objects``,
+    ``n_pairs``). Raises DataError naming the index when it cannot be read."""
+    index = Path(folder) / SHARD_INDEX
+    try:
+        entries = json.loads(index.read_text())["shards"]
+        for e in entries:
+            e["file"] = str(e["file"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise DataError(f"{index}: unreadable shard index ({exc})") from None
+    return entries
+
+
 def check_version(path: Path, schema_attr: Any) -> None:
     """Refuse a file of another major schema version, naming the file and both versions."""
     text = schema_attr.decode() if isinstance(schema_attr, bytes) else str(schema_attr)
@@ -156,10 +173,11 @@ def read_file(path: Path, kind: str | None = None, *, verify: bool = True
     return arrays, attrs
 
 
-def validate_file(path: Path) -> list[str]:
-    """Every problem of one file against the schema (empty when valid)."""
+def validate_file(path: Path, *, verify: bool = True) -> list[str]:
+    """Every problem of one file against the schema (empty when valid); ``verify`` as for
+    :func:`read_file` (off where the caller has just compared the file with its manifest)."""
     try:
-        arrays, attrs = read_file(path)
+        arrays, attrs = read_file(path, verify=verify)
     except SchemaError as exc:
         return [str(exc)]
     problems = [f"{path}: missing root attribute {a}" for a in ("schema", "kind", "stage", "config", "seed", "object_id")

@@ -45,13 +45,12 @@ from torch.utils.data import Dataset
 from cograsp.errors import ConfigError, DataError, SchemaError
 from cograsp.run import RunFolder, check_recorded
 from cograsp.seeds import rng_for
-from cograsp.store import check_version
+from cograsp.store import SHARD_GLOB, SHARD_INDEX, check_version, read_shard_index
 
 # ---------------------------------------------------------------------------------------------
 # Constants, in one place.
 # ---------------------------------------------------------------------------------------------
 SHARD_KIND = "shard"  # root attribute ``kind`` of a training shard (cograsp.labelers.shards)
-SHARD_GLOB = "shard-*.h5"  # shard file names inside an export folder
 DEFAULT_CACHE_OBJECTS = 64  # objects whose arrays a PairDataset keeps per worker process
 OBJECT_POINTS_STAGE = "reader/object_points"  # seed salt of the fixed PC^c subset
 LABEL_MODES = ("computed", "reviewed", "majority")
@@ -152,7 +151,7 @@ def expand_sources(paths: Sequence[Path | str]) -> list[Source]:
             out.append(Source(p, "shard"))
         elif p.is_dir() and ((p / "manifest.json").is_file() or (p / "objects").is_dir()):
             out.append(Source(p, "run"))
-        elif p.is_dir() and (p / "shards.json").is_file():  # the export's listing decides
+        elif p.is_dir() and (p / SHARD_INDEX).is_file():  # the export's listing decides
             out += [Source(s, "shard") for s in _listed_shards(p)]
         elif p.is_dir() and sorted(p.glob(SHARD_GLOB)):
             out += [Source(s, "shard") for s in sorted(p.glob(SHARD_GLOB))]
@@ -171,11 +170,8 @@ def expand_sources(paths: Sequence[Path | str]) -> list[Source]:
 def _listed_shards(folder: Path) -> list[Path]:
     """The shards ``folder/shards.json`` lists, in order; DataError naming any that is missing
     (a partial copy) or an unreadable listing. ``cograsp inspect FOLDER`` checks their sha256."""
-    index = folder / "shards.json"
-    try:
-        names = [str(e["file"]) for e in json.loads(index.read_text())["shards"]]
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise DataError(f"{index}: unreadable shard index ({exc})") from None
+    index = folder / SHARD_INDEX
+    names = [e["file"] for e in read_shard_index(folder)]
     missing = [n for n in names if not (folder / n).is_file()]
     if missing:
         raise DataError(f"{index} lists {len(missing)} shard(s) that are not in {folder}: "

@@ -43,7 +43,7 @@ from cograsp.labelers.reader import (
 )
 from cograsp.run import RunFolder, atomic_write_text
 from cograsp.schema import SCHEMA, Dataset, FileKind, register
-from cograsp.store import COMPRESSION, _check_shapes, provenance, sha256_file
+from cograsp.store import COMPRESSION, SHARD_INDEX, _check_shapes, provenance, sha256_file
 
 # ---------------------------------------------------------------------------------------------
 # Constants, in one place.
@@ -51,8 +51,8 @@ from cograsp.store import COMPRESSION, _check_shapes, provenance, sha256_file
 DEFAULT_PAIRS_PER_SHARD = 2_000_000  # pairs before a new shard is started (whole objects)
 CHUNK_BYTES = 256 * 1024  # target size of one HDF5 chunk (whole rows along axis 0)
 COMPRESS_MIN_BYTES = 64 * 1024  # smaller datasets are stored contiguous, uncompressed
-SHARD_NAME = "shard-{:05d}.h5"  # matches reader.SHARD_GLOB
-INDEX_NAME = "shards.json"
+SHARD_NAME = "shard-{:05d}.h5"  # matches store.SHARD_GLOB
+INDEX_NAME = SHARD_INDEX
 
 SHARD = FileKind(
     kind=SHARD_KIND,
