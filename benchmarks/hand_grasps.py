@@ -81,7 +81,13 @@ from cograsp.datagen.hand_grasps import (
     synthesize_hand_grasps,
     trilinear_torch,
 )
-from cograsp.datagen.hand_hold import HOLD_MAX_DISPLACEMENT_M, HoldSim, hand_bones, hold_test
+from cograsp.datagen.hand_hold import (
+    HOLD_MAX_DISPLACEMENT_M,
+    MAX_FRICTION,
+    HoldSim,
+    hand_bones,
+    hold_test,
+)
 from cograsp.datagen.hand_model import HandModel
 from cograsp.datagen.physics import SimObject
 from cograsp.datagen.sdf import VoxelSDF
@@ -274,8 +280,8 @@ def main() -> None:
         frictions = tuple(float(f) for f in args.hold_friction.split(",") if f.strip())
     except ValueError:
         parser.error(f"--hold-friction: comma-separated numbers, got {args.hold_friction!r}")
-    if not frictions or not all(0 <= f <= 10 for f in frictions):
-        parser.error(f"--hold-friction: numbers in [0, 10], got {args.hold_friction!r}")
+    if not frictions or not all(0 <= f <= MAX_FRICTION for f in frictions):
+        parser.error(f"--hold-friction: numbers in [0, {MAX_FRICTION:g}], got {args.hold_friction!r}")
     extra = [f"held@{f:g}" for f in frictions[1:]]
     model = HandModel.default()
     bones = hand_bones(model)

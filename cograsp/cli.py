@@ -691,10 +691,10 @@ def train(
         from cograsp.viz.review import install_review_reader
 
         install_review_reader()
-    RunFolder.existing(run)  # never a new, empty folder with only a config in it
+    folder = RunFolder.existing(run)  # never a new, empty folder with only a config in it
     cfg = _config(run, preset, config, set_, {"train": {"epochs": epochs, "split": split,
                                                          "max_pairs": max_pairs, "labels": labels}})
-    RunFolder(run).save_config(cfg)
+    folder.save_config(cfg)
     out_dir = out_dir or run / "training"
     from cograsp.training.train import TrainingInterrupted
 
@@ -975,10 +975,10 @@ def evaluate_scenes(
     .json beside them (docs/perception.md)."""
     from cograsp.labelers.scene_picks import check_scene_ids, scene_table2
 
-    folder = RunFolder.existing(run, make=f"cograsp render --run {run} --set render.scenes=2")
+    render = f"cograsp render --run {run} --set render.scenes=2"
+    folder = RunFolder.existing(run, make=render)
     if not folder.units("scene"):
-        raise CograspError(f"{run}: no rendered scene; render some first (`cograsp render --run {run} "
-                           "--set render.scenes=2`)")
+        raise CograspError(f"{run}: no rendered scene; render some first (`{render}`)")
     chosen = tuple(x.strip() for x in scenes.split(",") if x.strip()) if scenes is not None else None
     explicit = {"scene_check": {"completions": completions, "views": views, "scenes": chosen}}
     cfg = _config(run, preset, config, set_, {"run": {"executor": executor, "workers": workers,

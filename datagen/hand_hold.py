@@ -62,6 +62,7 @@ HOLD_DIRECTIONS = np.array(
 # ~1000 N on an 80 g mug and squeeze it out (docs/hand_grasps.md, "Hold test").
 HAND_STIFFNESS = 1e3  # N/m, contact stiffness of the hand pieces ...
 HAND_DAMPING = 20.0  # ... and damping, N s/m: 2 sqrt(k m), critical for 100 g on one contact
+MAX_FRICTION = 10.0  # friction coefficients accepted (hands.hold_friction's bound too)
 MIN_PIECE_VERTICES = 4  # a piece with fewer posed vertices (or a flat set) is left out
 PALM_PIECES = 16  # the wrist bone's vertices (the palm and back of the hand) are split into
 # this many cells on the flat template (farthest-point seeds, nearest seed): one hull of the
@@ -266,8 +267,8 @@ def hold_test(
         problems.append(f"duration_s must be > 0, got {duration_s}")
     if not max_displacement_m > 0:
         problems.append(f"max_displacement_m must be > 0, got {max_displacement_m}")
-    if not 0 <= friction <= 10:
-        problems.append(f"friction must be in [0, 10], got {friction}")
+    if not 0 <= friction <= MAX_FRICTION:
+        problems.append(f"friction must be in [0, {MAX_FRICTION:g}], got {friction}")
     if not isinstance(sim_object, SimObject):
         problems.append(f"sim_object must be a SimObject, got {type(sim_object).__name__}")
     if problems:
