@@ -57,6 +57,11 @@ side by side in one run (the ``mode`` column; prior off has no region term and r
 
     python benchmarks/hand_grasps.py --no-off --off-region near,strict --ycb all --num 10
 
+``--force-closure 0,100`` does the same for the force-closure term's weight
+(``hands.force_closure``; the ``fc`` column), crossed with the off-region modes:
+
+    python benchmarks/hand_grasps.py --no-off --force-closure 0,100 --ycb all --num 10
+
 Torch runs on one thread inside the synthesiser (``TORCH_THREADS``); medians come last.
 """
 
@@ -271,7 +276,16 @@ def main() -> None:
     parser.add_argument("--off-region", default="near",
                         help="the off-region term(s), comma-separated: near, strict (hands.off_region); "
                              "with two, each object runs under both, side by side (the sweep takes the first)")
+    parser.add_argument("--force-closure", default="0",
+                        help="weight(s) of the force-closure term, comma-separated (hands.force_closure; "
+                             "0: off); with two, each object runs under both, side by side")
     args = parser.parse_args()
+    try:
+        fcs = tuple(float(w) for w in args.force_closure.split(",") if w.strip())
+    except ValueError:
+        parser.error(f"--force-closure: comma-separated numbers, got {args.force_closure!r}")
+    if not fcs or not all(w >= 0 for w in fcs):
+        parser.error(f"--force-closure: numbers >= 0, got {args.force_closure!r}")
     modes = tuple(m for m in args.off_region.split(",") if m)
     if not modes or set(modes) - set(OFF_REGION_MODES):
         parser.error(f"--off-region: any of {', '.join(OFF_REGION_MODES)}, got {args.off_region!r}")
@@ -305,7 +319,7 @@ def main() -> None:
                     print(f"{rec.object_id:28s} {'on' if prior else 'off':5s} {metrics_row(m)}")
         return
     header = (
-        f"{'object':28s} {'prior':5s} {'mode':6s} {'outcome':9s} {'kept':>4s} {'field':>6s} "
+        f"{'object':28s} {'prior':5s} {'mode':6s} {'fc':>5s} {'outcome':9s} {'kept':>4s} {'field':>6s} "
         f"{'opt':>6s} {'meas':>5s} {'acc/s':>6s} {'reject':>6s} {'sdf q':>6s} "
         f"{'sdf f+b':>7s} {'region':>6s} {'contact':>7s} {'area':>5s} "
         f"{'h-in-o':>6s} {'o-in-h':>6s} {'q std':>5s} {'palm std':>8s} {'len std':>7s} "
@@ -315,8 +329,8 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for rec in objects(Path(tmp), ycb_ids, not args.no_builtin, decompose=True):
-            runs = [(True, m) for m in modes] + ([] if args.no_off else [(False, "near")])
-            for prior, mode in runs:
+            runs = [(True, m, w) for m in modes for w in fcs] + ([] if args.no_off else [(False, "near", 0.0)])
+            for prior, mode, fc in runs:
                 hg = synthesize_hand_grasps(
                     model,
                     rec.volume_vertices,
@@ -332,6 +346,7 @@ def main() -> None:
                     rounds=args.rounds,
                     object_in_hand_check=args.object_in_hand_check,
                     off_region=mode,
+                    force_closure=fc,
                 )
                 s = hg.stats
                 work = s["optimise_s"] + s["measure_s"]
@@ -342,17 +357,17 @@ def main() -> None:
                 contact = contact_share(rec, hg.vertices) if hg.n_accepted else float("nan")
                 m = kept_metrics(model, rec, hg.vertices, hg.pose, hg.betas, hg.penetration_mm)
                 h = hold_columns(rec, hg.vertices, bones, frictions)
-                rows.append(((prior, mode), rate, reject, region, contact, m["o_in_h"], h["hold"],
+                rows.append(((prior, mode, fc), rate, reject, region, contact, m["o_in_h"], h["hold"],
                              h["eject"], h["held"], h["n"], *(h[k] for k in extra)))
                 if args.save:
                     args.save.mkdir(parents=True, exist_ok=True)
-                    suffix = "" if mode == "near" else f"_{mode}"
+                    suffix = ("" if mode == "near" else f"_{mode}") + (f"_fc{fc:g}" if fc else "")
                     np.savez(args.save / f"{rec.object_id.replace('/', '_')}_{int(prior)}{suffix}.npz",
                              vertices=hg.vertices, pose=hg.pose, betas=hg.betas,
                              pen=hg.penetration_mm)
                 print(
                     f"{rec.object_id:28s} {'on' if prior else 'off':5s} {mode if prior else '-':6s} "
-                    f"{hg.outcome:9s} "
+                    f"{fc:5g} {hg.outcome:9s} "
                     f"{hg.n_accepted:4d} {s['field_s']:6.2f} {s['optimise_s']:6.2f} "
                     f"{s['measure_s']:5.2f} {rate:6.1f} {reject:6.2f} {s['sdf_query_s']:6.2f} "
                     f"{alone:7.2f} {region:6.2f} {contact:7.2f} {region_area(rec):5.2f} "
@@ -362,14 +377,14 @@ def main() -> None:
                 )
     for key in dict.fromkeys(r[0] for r in rows):
         sel = [r for r in rows if r[0] == key]
-        prior, mode = key
+        prior, mode, fc = key
         if sel:
             med = np.nanmedian(np.array([r[1:] for r in sel]), axis=0)
             shares = [r[4] for r in sel if np.isfinite(r[4])]
             low = f"{min(shares):.2f}" if shares else "n/a"
             print(
                 f"{'median':28s} {'on' if prior else 'off':5s} {mode if prior else '-':6s} "
-                f"acc/s {med[0]:.1f}  "
+                f"{fc:5g} acc/s {med[0]:.1f}  "
                 f"reject {med[1]:.2f}  region {med[2]:.2f} (pooled mean "
                 f"{np.mean([r[3] for r in sel]):.2f})  contact {med[3]:.2f} (lowest {low})  o-in-h max "
                 f"{np.nanmax([r[5] for r in sel]):.1f} mm  hold {med[5]:.2f} (pooled "

@@ -615,6 +615,7 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
         region_points=points[region] if region.any() else None, prior=h.prior,
         max_penetration_mm=h.max_penetration_mm, max_object_in_hand_mm=h.max_object_in_hand_mm,
         min_contacts=h.min_contacts, betas_scale=h.betas_scale, off_region=h.off_region,
+        force_closure=h.force_closure,
         steps=min(h.steps, INFER_HAND_STEPS),
         # a robot waits for these: a small batch and at most INFER_HAND_ROUNDS rounds; with no
         # hand accepted the candidates are ranked by quality (info ranked_by says so)

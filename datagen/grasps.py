@@ -247,7 +247,7 @@ def hand_grasps_for(rec: ObjectRecord, cfg, n: int, rng, *, region_mask=None, mo
         prior=cfg.prior, max_penetration_mm=cfg.max_penetration_mm,
         max_object_in_hand_mm=cfg.max_object_in_hand_mm, object_in_hand_check=cfg.object_in_hand_check,
         min_contacts=cfg.min_contacts, betas_scale=cfg.betas_scale, off_region=cfg.off_region,
-        steps=cfg.steps, batch=cfg.batch, rounds=cfg.rounds)
+        force_closure=cfg.force_closure, steps=cfg.steps, batch=cfg.batch, rounds=cfg.rounds)
 
 
 def hands_fingerprint(cfg) -> str | None:
@@ -255,11 +255,14 @@ def hands_fingerprint(cfg) -> str | None:
     where it is not "near", the term every run made before the option had (a field left out of
     the digest, so adding it kept those runs' hands up to date; docs of ``opt(digest=False)``;
     "near" stays unmarked even if the default changes, since that is what their files hold),
-    and ``hands.hold_friction`` where a hold test runs with other than 1.0 (also out of the
-    digest). Every stage whose output the hands change folds it in: hand-grasps, select,
+    ``hands.force_closure`` where it is on (the same way: 0 leaves the term out, as every run
+    before it), and ``hands.hold_friction`` where a hold test runs with other than 1.0 (also
+    out of the digest). Every stage whose output the hands change folds it in: hand-grasps, select,
     check-scenes."""
     h = cfg.hands
     marks = [] if h.off_region == "near" else [f"off_region={h.off_region}"]
+    if h.force_closure:  # 0 (the term left out) stays unmarked: what every earlier run's hands hold
+        marks.append(f"force_closure={h.force_closure:g}")
     if (h.hold_test or h.keep_held) and h.hold_friction != 1.0:  # the tested hands' held column
         marks.append(f"hold_friction={h.hold_friction:g}")
     return ";".join(marks) or None

@@ -110,6 +110,13 @@ OUTSIDE_SLACK_MM = 10.0  # contacts up to this far from the region are not "outs
 OFF_REGION_MODES = ("near", "strict")
 STRICT_OFF_REGION_WEIGHT = 0.3  # per vertex-touching-mm outside the region (chosen on seed-1
 STRICT_TOUCH_MM = 3.0  # built-ins, docs/hand_grasps.md); touching = exp(-|sdf| / this)
+# the force-closure term (hands.force_closure > 0; off by default): DexGraspNet's E_fc
+# (Wang et al., ICRA 2023) on the six digit groups' contact points: with unit forces along the
+# inward surface normals at the groups' soft-min contact points x_g, weighted by
+# GROUP_WEIGHTS, the net force and the net torque (about the object's surface centroid, divided
+# by FC_LENGTH_M) should vanish, so that squeezing the contacts balances instead of pushing
+# the object out of the hand (docs/hand_grasps.md, "Force closure")
+FC_LENGTH_M = 0.05  # torque scale: a moment arm of this counts like a unit force
 PALMAR_COS = 0.2  # contact candidates: template normal within ~78 deg of the palm normal
 TIP_COS = 0.5  # ... or distal-segment vertices whose normal points distally
 
@@ -1353,9 +1360,11 @@ class _Problem:
         surface_samples: np.ndarray,
         object_samples: np.ndarray | None = None,
         off_region: str = "near",
+        force_closure: float = 0.0,
     ):
         self.model = model
         self.off_region = off_region
+        self.fc_weight = float(force_closure)
         self.sdf = sdf
         self.device = device
         dt = model.dtype
@@ -1394,6 +1403,22 @@ class _Problem:
         self.frames = torch.as_tensor(lim.frames, device=device).to(dt)
         self.sdf_time = 0.0
         self.sdf_points = 0
+        self.cand_full = torch.as_tensor(ids[cand], device=device)  # (G, L) model vertex ids
+        # unit outward normals on the SDF's grid, one grid per axis (the force-closure term, and
+        # its measure of every delivered hand)
+        g = np.stack(np.gradient(np.asarray(sdf.grid, np.float64), sdf.pitch), axis=0)
+        g /= np.maximum(np.linalg.norm(g, axis=0, keepdims=True), 1e-12)
+        self.ngrid = torch.as_tensor(g, device=device).to(dt)
+        self.grid_hi = self.origin + sdf.pitch * (torch.tensor(sdf.grid.shape, device=device) - 1).to(dt)
+        self.centre = torch.as_tensor(surface_samples.mean(axis=0), device=device).to(dt)
+
+    def normals(self, pts: torch.Tensor) -> torch.Tensor:
+        """(..., 3) unit outward normals of the field at pts (..., 3), trilinear on the
+        gradient grids (differentiable; points clamped into the grid)."""
+        p = torch.minimum(torch.maximum(pts, self.origin), self.grid_hi)
+        n = torch.stack([trilinear_torch(self.ngrid[k], self.origin, self.sdf.pitch, p)
+                         for k in range(3)], dim=-1)
+        return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-9)
 
     def query(self, pts: torch.Tensor) -> torch.Tensor:
         t0 = time.perf_counter()
@@ -1522,6 +1547,24 @@ def _capsule_samples(problem: _Problem, pool, a, b):
     return torch.gather(pool, 1, top[..., None].expand(-1, -1, 3))
 
 
+def force_closure_energy(problem: _Problem, cand_points: torch.Tensor, cand_dist_mm: torch.Tensor
+                         ) -> torch.Tensor:
+    """(B,) DexGraspNet's force-closure energy of the digit groups' contacts: |F|^2 + |T|^2
+    with F = sum_g w_g n_g and T = sum_g w_g (x_g - c) x n_g / FC_LENGTH_M, where x_g is group
+    g's soft-min contact point (its candidates ``cand_points`` (B, G, L, 3) weighted by
+    softmax(-distance / SOFTMIN_TAU_MM) of ``cand_dist_mm`` (B, G, L)), n_g the field's unit
+    normal there, w_g = GROUP_WEIGHTS normalised to sum 1, c the object's surface centroid.
+    Zero when unit pushes at the contacts balance in force and torque."""
+    d = torch.where(problem.cand_valid[None], cand_dist_mm, torch.full_like(cand_dist_mm, 1e6))
+    w = torch.softmax(-d / SOFTMIN_TAU_MM, dim=-1)
+    x = (w[..., None] * cand_points).sum(dim=2)  # (B, G, 3)
+    n = problem.normals(x)
+    gw = (problem.group_w / problem.group_w.sum())[None, :, None]
+    force = (gw * n).sum(dim=1)
+    torque = (gw * torch.cross(x - problem.centre, n, dim=-1)).sum(dim=1) / FC_LENGTH_M
+    return (force * force).sum(dim=-1) + (torque * torque).sum(dim=-1)
+
+
 def _energy(problem: _Problem, logits, r6, transl, use_region: bool, shaped=None, held=None):
     """Total energy (B,), MANO pose (B, 45) and rotation (B, 3, 3) object_from_hand, with the
     optimisation subset's vertices posed by :class:`FastHand` for ``shaped``
@@ -1557,9 +1600,14 @@ def _energy(problem: _Problem, logits, r6, transl, use_region: bool, shaped=None
         )
         dist = dist + reg
     contact = (_softmin(dist, SOFTMIN_TAU_MM, problem.cand_valid[None]) * problem.group_w).sum(1)
+    fc = None
+    if problem.fc_weight > 0:
+        fc = force_closure_energy(problem, verts[:, problem.cand_ids], (cand - CONTACT_TARGET_MM).abs())
     d2 = ((local[:, None] - problem.protos[None]) ** 2).sum(dim=(2, 3))  # (B, K)
     prior = _softmin(d2, POSE_TAU_RAD2)
     total = WEIGHTS["contact"] * contact + WEIGHTS["penetration"] * pen + WEIGHTS["pose"] * prior
+    if fc is not None:
+        total = total + problem.fc_weight * fc
     if held is not None:  # object samples inside the hand's capsules
         a, b = _capsules_posed(problem, rots, trans, rot, transl)
         inner = torch.relu(_capsule_depth(held, a, b, problem.cap_r) * 1e3)
@@ -1651,6 +1699,8 @@ def _optimise(
         keypoints = torch.einsum("nij,nkj->nki", rot, out.keypoints) + transl[:, None]
         approach = problem.model.approach(verts)
         sdf = problem.query(verts)
+        fc = force_closure_energy(problem, verts[:, problem.cand_full],
+                                  (sdf[:, problem.cand_full] * 1e3 - CONTACT_TARGET_MM).abs())
     as_np = lambda x: x.detach().cpu().double().numpy()  # noqa: E731
     return {
         "energy": as_np(energy),
@@ -1663,6 +1713,7 @@ def _optimise(
         "keypoints": as_np(keypoints),
         "approach": as_np(approach),
         "sdf": as_np(sdf),
+        "force_closure": as_np(fc),
         "proto": proto,
     }
 
@@ -1716,6 +1767,7 @@ def synthesize_hand_grasps(
     min_contacts: int = 3,
     betas_scale: float = 1.0,
     off_region: str = "near",
+    force_closure: float = 0.0,
     steps: int = 150,
     batch: int = 64,
     rounds: int = 4,
@@ -1755,6 +1807,9 @@ def synthesize_hand_grasps(
         palmar contact candidates touching the surface more than 10 mm from the region) or
         "strict" (every optimised vertex touching it more than ``REGION_DISTANCE_M`` from the
         region: contacts on the region, at a lower accept rate; docs/hand_grasps.md)
+    force_closure : weight of DexGraspNet's force-closure energy on the digit groups' contacts
+        (:func:`force_closure_energy`; 0, the default, leaves it out): hands whose contact
+        normals balance, so that a squeeze holds instead of pushing the object out
     steps, batch, rounds : Adam steps per batch, hands per batch, batches at most
     device : torch device
 
@@ -1779,6 +1834,8 @@ def synthesize_hand_grasps(
                         f"got {object_in_hand_check!r}")
     if off_region not in OFF_REGION_MODES:
         problems.append(f"off_region must be one of {', '.join(OFF_REGION_MODES)}, got {off_region!r}")
+    if not (np.isfinite(force_closure) and force_closure >= 0):
+        problems.append(f"force_closure must be a finite number >= 0, got {force_closure}")
     if not (np.isfinite(betas_scale) and betas_scale >= 0):
         problems.append(f"betas_scale must be a finite number >= 0, got {betas_scale}")
     cloud = points is not None or normals is not None
@@ -1857,7 +1914,7 @@ def synthesize_hand_grasps(
     stats["field_s"] += time.perf_counter() - t0
     problem = _Problem(
         model, sdf, region_grid if use_region else None, device, seeds, samples, surface.samples,
-        off_region,
+        off_region, force_closure,
     )
     groups = vertex_groups(model)
     palm_ids = model.faces[model.palm_faces].reshape(-1).cpu().numpy()
@@ -1972,6 +2029,9 @@ def synthesize_hand_grasps(
             "n_tried": n_tried,
             "n_accepted_total": n_accepted,
             "rejections": reasons,
+            # the force-closure energy of the delivered hands (force_closure_energy; measured
+            # whether the term is on or not), median
+            "force_closure_median": float(np.median(sel["force_closure"])) if n_out else None,
             "total_s": time.perf_counter() - t_start,
             "sdf_pitch_m": sdf.pitch,
         }
@@ -2000,6 +2060,8 @@ def synthesize_hand_grasps(
         "sdf_pitch_m": sdf.pitch,
         "hand_model": str("mano" if getattr(model, "is_official", False) else "cograsp_open_hand"),
     }
+    if force_closure > 0:  # (only then: results without the term stay as they were)
+        params["force_closure"] = {"weight": float(force_closure), "length_m": FC_LENGTH_M}
     if off_region == "strict":
         params["strict_off_region"] = {"weight": STRICT_OFF_REGION_WEIGHT,
                                        "touch_mm": STRICT_TOUCH_MM,

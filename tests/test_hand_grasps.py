@@ -17,6 +17,7 @@ from cograsp.config import build_config
 from cograsp.datagen.hand_grasps import (
     BETA_CLIP,
     CONTACT_DISTANCE_M,
+    FC_LENGTH_M,
     FastHand,
     HandGrasps,
     RayParity,
@@ -24,6 +25,7 @@ from cograsp.datagen.hand_grasps import (
     accepted_mask,
     cloud_sdf,
     cloud_signed_distance,
+    force_closure_energy,
     hand_capsules,
     hand_interior_radii,
     hand_point_ids,
@@ -598,6 +600,67 @@ def test_strict_off_region_puts_the_mugs_contacts_on_the_handle(runs, model, six
     assert (strict.contact_vertices >= 3).all()
 
 
+class _FCStub:
+    """What force_closure_energy reads of a problem: candidate mask, group weights, the
+    centre and a normal field (here radial about the origin: a sphere's, or a constant one)."""
+
+    def __init__(self, weights, normal=None):
+        self.group_w = torch.tensor(weights, dtype=torch.float64)
+        self.cand_valid = torch.ones((len(weights), 2), dtype=torch.bool)
+        self.centre = torch.zeros(3, dtype=torch.float64)
+        self._normal = normal
+
+    def normals(self, pts):
+        if self._normal is None:
+            return pts / pts.norm(dim=-1, keepdim=True)
+        return self._normal(pts)
+
+
+def _fc(stub, points, dist_mm):
+    return float(force_closure_energy(stub, torch.tensor([points], dtype=torch.float64),
+                                      torch.tensor([dist_mm], dtype=torch.float64))[0])
+
+
+def test_force_closure_energy_on_hand_computed_contacts():
+    """DexGraspNet's E_fc on contacts worked out by hand: |sum w n|^2 + |sum w x x n / L|^2,
+    w the group weights normalised to sum 1, each group's contact its soft-min candidate."""
+    r = 0.03
+    far = 100.0  # mm: a candidate this much farther than its group's other one does not count
+    # two equal groups at opposite poles of a sphere: the pushes cancel, no torque
+    two = _FCStub([1.0, 1.0])
+    assert _fc(two, [[[r, 0, 0], [0, r, 0]], [[-r, 0, 0], [0, 0, r]]],
+               [[0.0, far], [0.0, far]]) == pytest.approx(0.0, abs=1e-12)
+    # the soft-min picks the near candidate: with the first group's contact at (0, r, 0) the
+    # normals are (0, 1, 0) and (-1, 0, 0): F = (-1/2, 1/2, 0), |F|^2 = 1/2 (radial: no torque)
+    assert _fc(two, [[[r, 0, 0], [0, r, 0]], [[-r, 0, 0], [0, 0, r]]],
+               [[far, 0.0], [0.0, far]]) == pytest.approx(0.5, abs=1e-9)
+    # one group only (the other's weight 0): a unit push, |F|^2 = 1
+    one = _FCStub([1.0, 0.0])
+    assert _fc(one, [[[r, 0, 0]] * 2, [[0, r, 0]] * 2], [[0.0, 0.0], [0.0, 0.0]]) == pytest.approx(1.0)
+    # a couple: +y at (L, 0, 0) and -y at (-L, 0, 0) cancel in force, torque 1/2 (0, 0, L) + 1/2
+    # (0, 0, L) = (0, 0, L), over L: 1
+    couple = _FCStub([2.0, 2.0], normal=lambda p: torch.stack(
+        [torch.zeros_like(p[..., 0]), torch.sign(p[..., 0]), torch.zeros_like(p[..., 0])], dim=-1))
+    L = FC_LENGTH_M
+    assert _fc(couple, [[[L, 0, 0]] * 2, [[-L, 0, 0]] * 2], [[0.0, 0.0], [0.0, 0.0]]) == pytest.approx(1.0)
+
+
+def test_force_closure_term_balances_the_contacts(model, builtin_records):
+    """hands.force_closure on: the delivered hands' force-closure energy (measured either way,
+    stats["force_closure_median"]) falls, recorded in params; a negative weight is refused."""
+    rec = builtin_records["builtin/screwdriver-0"]
+    off = run(model, rec)
+    on = run(model, rec, force_closure=100.0)
+    assert off.outcome == on.outcome == "ok", (off.message, on.message)
+    assert "force_closure" not in off.params
+    assert on.params["force_closure"] == {"weight": 100.0, "length_m": FC_LENGTH_M}
+    e_off, e_on = off.stats["force_closure_median"], on.stats["force_closure_median"]
+    assert e_on < 0.8 * e_off, (e_off, e_on)  # measured 0.24 -> 0.17 at these settings
+    assert exact_depth_mm(rec, on.vertices).max() <= 5.0 + 1e-6
+    with pytest.raises(ConfigError, match="force_closure must be a finite number >= 0"):
+        run(model, rec, force_closure=-1.0)
+
+
 def test_off_region_option_keeps_existing_hashes_and_marks_the_stages_that_read_it():
     """hands.off_region is left out of the section digest (opt(digest=False)): the default
     leaves every stage's hash as it was, and "strict" changes those that synthesise hands
@@ -613,6 +676,12 @@ def test_off_region_option_keeps_existing_hashes_and_marks_the_stages_that_read_
         changes = name in ("hand-grasps", "select", "check-scenes")
         assert (config_hash(near, stage) != config_hash(strict, stage)) == changes, name
     assert '"off_region": "strict"' in strict.section_json("hands")  # recorded in the files
+    # hands.force_closure the same way: 0 (the default) keeps the hashes, a weight marks them
+    fc = build_config(preset="tiny", sets=["hands.force_closure=100"])
+    assert near.hash_of("hands") == fc.hash_of("hands")
+    for name, stage in STAGES.items():
+        changes = name in ("hand-grasps", "select", "check-scenes")
+        assert (config_hash(near, stage) != config_hash(fc, stage)) == changes, name
     # hands.hold_friction (also out of the digest) matters only where a hold test runs
     rough = build_config(preset="tiny", sets=["hands.hold_friction=3"])
     tested = build_config(preset="tiny", sets=["hands.hold_test=true"])
