@@ -205,7 +205,7 @@ SWEEP_CHUNK = 64  # hands measured together
 
 
 def sweep(model, recs: list[ObjectRecord], total: int, steps: int, batch: int, check: str = "samples",
-          off_region: str = "near") -> None:
+          off_region: str = "near", force_closure: float = 0.0) -> None:
     """The two-way depth of about ``total`` accepted hands over ``recs`` (module doc)."""
     from scipy.spatial import cKDTree
 
@@ -226,7 +226,7 @@ def sweep(model, recs: list[ObjectRecord], total: int, steps: int, batch: int, c
             rng_for(0, rec.object_id, "hand-sweep"), render_vertices=rec.vertices,
             render_faces=rec.faces, region_mask=rec.region_mask, prior=True, steps=steps,
             batch=batch, rounds=max(4, 8 * per // batch + 8), object_in_hand_check=check,
-            off_region=off_region)
+            off_region=off_region, force_closure=force_closure)
         synth_s = time.perf_counter() - t0
         samples = object_samples(rec.volume_vertices, rec.volume_faces, np.random.default_rng(1),
                                  spacing=SWEEP_SPACING_M, max_samples=SWEEP_MAX_SAMPLES)
@@ -278,7 +278,8 @@ def main() -> None:
                              "with two, each object runs under both, side by side (the sweep takes the first)")
     parser.add_argument("--force-closure", default="0",
                         help="weight(s) of the force-closure term, comma-separated (hands.force_closure; "
-                             "0: off); with two, each object runs under both, side by side")
+                             "0: off); with two, each object runs under both, side by side (the sweep "
+                             "takes the first)")
     args = parser.parse_args()
     try:
         fcs = tuple(float(w) for w in args.force_closure.split(",") if w.strip())
@@ -302,7 +303,7 @@ def main() -> None:
     if args.sweep:
         with tempfile.TemporaryDirectory() as tmp:
             sweep(model, objects(Path(tmp), ycb_ids, not args.no_builtin), args.sweep,
-                  args.steps, args.batch, args.object_in_hand_check, modes[0])
+                  args.steps, args.batch, args.object_in_hand_check, modes[0], fcs[0])
         return
     if args.metrics:
         print(f"{'object':28s} {'prior':5s} {'h-in-o':>6s} {'o-in-h':>6s} {'q std':>5s} "
