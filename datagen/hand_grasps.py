@@ -1404,21 +1404,11 @@ class _Problem:
         self.sdf_time = 0.0
         self.sdf_points = 0
         self.cand_full = torch.as_tensor(ids[cand], device=device)  # (G, L) model vertex ids
-        # unit outward normals on the SDF's grid, one grid per axis (the force-closure term, and
-        # its measure of every delivered hand)
-        g = np.stack(np.gradient(np.asarray(sdf.grid, np.float64), sdf.pitch), axis=0)
-        g /= np.maximum(np.linalg.norm(g, axis=0, keepdims=True), 1e-12)
-        self.ngrid = torch.as_tensor(g, device=device).to(dt)
-        self.grid_hi = self.origin + sdf.pitch * (torch.tensor(sdf.grid.shape, device=device) - 1).to(dt)
         self.centre = torch.as_tensor(surface_samples.mean(axis=0), device=device).to(dt)
 
     def normals(self, pts: torch.Tensor) -> torch.Tensor:
-        """(..., 3) unit outward normals of the field at pts (..., 3), trilinear on the
-        gradient grids (differentiable; points clamped into the grid)."""
-        p = torch.minimum(torch.maximum(pts, self.origin), self.grid_hi)
-        n = torch.stack([trilinear_torch(self.ngrid[k], self.origin, self.sdf.pitch, p)
-                         for k in range(3)], dim=-1)
-        return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        """(..., 3) unit outward normals of the field at pts (..., 3) (:func:`field_normals`)."""
+        return field_normals(self.grid, self.origin, self.sdf.pitch, pts)
 
     def query(self, pts: torch.Tensor) -> torch.Tensor:
         t0 = time.perf_counter()
@@ -1545,6 +1535,40 @@ def _capsule_samples(problem: _Problem, pool, a, b):
         depth = _capsule_depth(pool, a, b, problem.cap_r)
         top = depth.topk(min(CAPSULE_SAMPLES, pool.shape[1]), dim=1).indices
     return torch.gather(pool, 1, top[..., None].expand(-1, -1, 3))
+
+
+_CORNERS = torch.tensor([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)])  # cell corners
+
+
+def field_normals(grid: torch.Tensor, origin: torch.Tensor, pitch: float, pts: torch.Tensor
+                  ) -> torch.Tensor:
+    """(..., 3) unit outward normals of the SDF ``grid`` (nx, ny, nz; node (i, j, k) at
+    ``origin + pitch * (i, j, k)``) at ``pts`` (..., 3): at the 8 grid nodes around each point
+    the gradient by central differences (one-sided on the grid's faces, as ``np.gradient``),
+    normalised, then trilinearly interpolated and normalised again; differentiable in pts
+    through the interpolation weights, points clamped into the grid. Computed at the points
+    only: gradient grids would cost 0.2 s and 70 MB on a 140^3 grid. Its reference is
+    interpolating the normalised ``np.gradient`` grids (tested equal)."""
+    n_ax = torch.tensor(grid.shape, device=pts.device)
+    u = torch.minimum(torch.clamp((pts - origin) / pitch, min=0.0), (n_ax - 1).to(pts.dtype))
+    i = torch.minimum(u.detach().floor().long(), n_ax - 2)
+    t = u - i.to(u.dtype)  # (..., 3) in [0, 1]
+    node = i[..., None, :] + _CORNERS.to(i.device)  # (..., 8, 3)
+    flat = grid.reshape(-1)
+    strides = torch.tensor((grid.shape[1] * grid.shape[2], grid.shape[2], 1), device=pts.device)
+    grads = []
+    for a in range(3):
+        lo, hi = node.clone(), node.clone()
+        lo[..., a] = (node[..., a] - 1).clamp(min=0)
+        hi[..., a] = (node[..., a] + 1).clamp(max=int(grid.shape[a]) - 1)
+        step = (hi[..., a] - lo[..., a]).to(grid.dtype) * pitch
+        grads.append((flat[(hi * strides).sum(-1)] - flat[(lo * strides).sum(-1)]) / step)
+    g = torch.stack(grads, dim=-1).to(pts.dtype)  # (..., 8, 3)
+    g = g / g.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    c = _CORNERS.to(pts.device, pts.dtype)
+    w = torch.where(c.bool(), t[..., None, :], 1 - t[..., None, :]).prod(dim=-1)  # (..., 8)
+    n = (w[..., None] * g).sum(dim=-2)
+    return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-9)
 
 
 def force_closure_energy(problem: _Problem, cand_points: torch.Tensor, cand_dist_mm: torch.Tensor

@@ -25,6 +25,7 @@ from cograsp.datagen.hand_grasps import (
     accepted_mask,
     cloud_sdf,
     cloud_signed_distance,
+    field_normals,
     force_closure_energy,
     hand_capsules,
     hand_interior_radii,
@@ -643,6 +644,43 @@ def test_force_closure_energy_on_hand_computed_contacts():
         [torch.zeros_like(p[..., 0]), torch.sign(p[..., 0]), torch.zeros_like(p[..., 0])], dim=-1))
     L = FC_LENGTH_M
     assert _fc(couple, [[[L, 0, 0]] * 2, [[-L, 0, 0]] * 2], [[0.0, 0.0], [0.0, 0.0]]) == pytest.approx(1.0)
+
+
+def test_field_normals_equal_interpolated_gradient_grids(builtin_records):
+    """field_normals (gradients at the cell's nodes only) against its reference: the whole
+    normalised np.gradient grids, interpolated by trilinear_torch per axis; and its autograd
+    gradient against finite differences; on the mug's SDF, inside and outside the grid."""
+    rec = builtin_records["builtin/mug-0"]
+    sdf = VoxelSDF.from_mesh(rec.volume_vertices, rec.volume_faces)
+    grid = torch.as_tensor(sdf.grid, dtype=torch.float64)
+    origin = torch.as_tensor(sdf.origin, dtype=torch.float64)
+    g = np.stack(np.gradient(np.asarray(sdf.grid, np.float64), sdf.pitch), axis=0)
+    g /= np.maximum(np.linalg.norm(g, axis=0, keepdims=True), 1e-12)
+    hi = sdf.origin + sdf.pitch * (np.array(sdf.grid.shape) - 1)
+    rng = np.random.default_rng(0)
+    pts = np.concatenate([rng.uniform(sdf.origin, hi, (400, 3)),
+                          rng.uniform(sdf.origin - 0.01, hi + 0.01, (100, 3)),  # some outside
+                          rec.volume_vertices[:100] + 1e-4])
+    p = torch.as_tensor(pts)
+    ref = torch.stack([trilinear_torch(torch.as_tensor(g[k]), origin, sdf.pitch,
+                                       torch.minimum(torch.maximum(p, origin), torch.as_tensor(hi)))
+                       for k in range(3)], dim=-1)
+    ref = ref / ref.norm(dim=-1, keepdim=True)
+    got = field_normals(grid, origin, sdf.pitch, p)
+    assert torch.allclose(got, ref, atol=1e-9)
+    assert torch.allclose(got.norm(dim=-1), torch.ones(len(p), dtype=torch.float64))
+    # the gradient of a projection of the normal, against central finite differences
+    q = torch.as_tensor(pts[:50] + 0.3 * sdf.pitch, dtype=torch.float64).requires_grad_()
+    d = torch.tensor([0.3, -0.5, 0.8], dtype=torch.float64)
+    (auto,) = torch.autograd.grad((field_normals(grid, origin, sdf.pitch, q) @ d).sum(), q)
+    eps = 1e-7
+    for a in range(3):
+        e = torch.zeros(3, dtype=torch.float64)
+        e[a] = eps
+        num = ((field_normals(grid, origin, sdf.pitch, q.detach() + e) @ d)
+               - (field_normals(grid, origin, sdf.pitch, q.detach() - e) @ d)) / (2 * eps)
+        inside = ((q.detach() > origin + sdf.pitch) & (q.detach() < torch.as_tensor(hi) - sdf.pitch)).all(1)
+        assert torch.allclose(auto[inside, a], num[inside], atol=1e-4, rtol=1e-4)
 
 
 def test_force_closure_term_balances_the_contacts(model, builtin_records):
