@@ -158,7 +158,7 @@ class HandsConfig:
     force_closure: float = opt(0.0, "weight of DexGraspNet's force-closure energy on the digit groups' contacts "
                                     "(their inward normals balance in force and torque, so a squeeze holds "
                                     "instead of pushing the object out; 0: off; 100 raises the YCB mirror's hold "
-                                    "rate from 32 to 41 % at a lower accept rate, docs/hand_grasps.md)", low=0.0, high=1e4, digest=False)
+                                    "rate from 32 to 43 % at a lower accept rate, docs/hand_grasps.md)", low=0.0, high=1e4, digest=False)
     steps: int = opt(150, "optimisation steps per batch of hands", low=1, high=100_000)
     batch: int = opt(64, "hands optimised together (several rounds until n are accepted)", low=1, high=4096)
     rounds: int = opt(4, "optimisation rounds before reporting a shortfall", low=1, high=100)
