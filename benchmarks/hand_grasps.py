@@ -254,6 +254,19 @@ def sweep(model, recs: list[ObjectRecord], total: int, steps: int, batch: int, c
           f"of {n_all}")
 
 
+def number_list(parser: argparse.ArgumentParser, flag: str, text: str, valid, bound: str
+                ) -> tuple[float, ...]:
+    """The comma-separated numbers of option ``flag`` (at least one, each ``valid``), or the
+    parser's error naming the flag, the ``bound`` and what was given."""
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        parser.error(f"{flag}: comma-separated numbers, got {text!r}")
+    if not values or not all(valid(v) for v in values):
+        parser.error(f"{flag}: numbers {bound}, got {text!r}")
+    return values
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--num", type=int, default=20, help="hands to keep per object")
@@ -281,22 +294,13 @@ def main() -> None:
                              "0: off); with two, each object runs under both, side by side (the sweep "
                              "takes the first)")
     args = parser.parse_args()
-    try:
-        fcs = tuple(float(w) for w in args.force_closure.split(",") if w.strip())
-    except ValueError:
-        parser.error(f"--force-closure: comma-separated numbers, got {args.force_closure!r}")
-    if not fcs or not all(w >= 0 for w in fcs):
-        parser.error(f"--force-closure: numbers >= 0, got {args.force_closure!r}")
+    fcs = number_list(parser, "--force-closure", args.force_closure, lambda w: w >= 0, ">= 0")
     modes = tuple(m for m in args.off_region.split(",") if m)
     if not modes or set(modes) - set(OFF_REGION_MODES):
         parser.error(f"--off-region: any of {', '.join(OFF_REGION_MODES)}, got {args.off_region!r}")
     ycb_ids = "all" if args.ycb == "all" else tuple(i for i in args.ycb.split(",") if i)
-    try:
-        frictions = tuple(float(f) for f in args.hold_friction.split(",") if f.strip())
-    except ValueError:
-        parser.error(f"--hold-friction: comma-separated numbers, got {args.hold_friction!r}")
-    if not frictions or not all(0 <= f <= MAX_FRICTION for f in frictions):
-        parser.error(f"--hold-friction: numbers in [0, {MAX_FRICTION:g}], got {args.hold_friction!r}")
+    frictions = number_list(parser, "--hold-friction", args.hold_friction,
+                            lambda f: 0 <= f <= MAX_FRICTION, f"in [0, {MAX_FRICTION:g}]")
     extra = [f"held@{f:g}" for f in frictions[1:]]
     model = HandModel.default()
     bones = hand_bones(model)

@@ -1624,13 +1624,11 @@ def _energy(problem: _Problem, logits, r6, transl, use_region: bool, shaped=None
         )
         dist = dist + reg
     contact = (_softmin(dist, SOFTMIN_TAU_MM, problem.cand_valid[None]) * problem.group_w).sum(1)
-    fc = None
-    if problem.fc_weight > 0:
-        fc = force_closure_energy(problem, verts[:, problem.cand_ids], (cand - CONTACT_TARGET_MM).abs())
     d2 = ((local[:, None] - problem.protos[None]) ** 2).sum(dim=(2, 3))  # (B, K)
     prior = _softmin(d2, POSE_TAU_RAD2)
     total = WEIGHTS["contact"] * contact + WEIGHTS["penetration"] * pen + WEIGHTS["pose"] * prior
-    if fc is not None:
+    if problem.fc_weight > 0:
+        fc = force_closure_energy(problem, verts[:, problem.cand_ids], (cand - CONTACT_TARGET_MM).abs())
         total = total + problem.fc_weight * fc
     if held is not None:  # object samples inside the hand's capsules
         a, b = _capsules_posed(problem, rots, trans, rot, transl)
