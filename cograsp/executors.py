@@ -40,6 +40,29 @@ class Outcome:
 
 ORPHAN_POLL_S = 1.0  # how often a pool worker checks that the command that started it lives
 
+_LAST_SIGINT = [float("-inf")]  # monotonic time of this process's last Ctrl-C (see _note_sigint)
+
+
+def _note_sigint(signum: int, frame: Any) -> None:
+    """SIGINT handler of a command that runs a pool: Python's default (KeyboardInterrupt), and
+    the time it came. A Ctrl-C from a terminal reaches the pool's workers too and kills them;
+    the command's own KeyboardInterrupt can be lost (raised inside a weakref callback, where
+    Python prints "Exception ignored" and goes on), so the pool breaking is then the only sign
+    left, and the time tells that it broke because of the Ctrl-C, not a crash."""
+    _LAST_SIGINT[0] = time.monotonic()
+    raise KeyboardInterrupt
+
+
+def _watch_sigint() -> None:
+    """Put :func:`_note_sigint` in place of Python's default SIGINT handler (main thread only;
+    a handler someone else installed, or an inherited "ignore", is left as it is)."""
+    import signal
+    import threading
+
+    if (threading.current_thread() is threading.main_thread()
+            and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
+        signal.signal(signal.SIGINT, _note_sigint)
+
 
 def _pin_threads(parent: int) -> None:
     """Initializer of every pool worker: BLAS at one thread, and exit when orphaned.
@@ -126,9 +149,12 @@ class ProcessExecutor:
     def __init__(self, workers: int = 0):
         self.workers = workers or os.cpu_count() or 1
         self._pool: ProcessPoolExecutor | None = None
+        self._started = float("inf")  # when the pool's workers were started
 
     def _ensure(self) -> ProcessPoolExecutor:
         if self._pool is None:
+            _watch_sigint()
+            self._started = time.monotonic()
             ctx = multiprocessing.get_context("spawn")
             self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx,
                                              initializer=_pin_threads, initargs=(os.getpid(),))
@@ -143,8 +169,14 @@ class ProcessExecutor:
             # benchmark's 1-vs-2-worker speed-up compares like with like.
             yield from SerialExecutor().map(fn, items, fail_fast)
             return
-        pool = self._ensure()
-        pending: dict[Future, Any] = {pool.submit(call_unit, fn, it): it for it in items}
+        try:
+            pending: dict[Future, Any] = {self._ensure().submit(call_unit, fn, it): it for it in items}
+        except BrokenProcessPool:
+            # the pool's idle workers died since its last map (a Ctrl-C, the OOM killer):
+            # stop if it was a Ctrl-C, else start a fresh pool
+            self._stop_if_interrupted()
+            self.close()
+            pending = {self._ensure().submit(call_unit, fn, it): it for it in items}
         suspects: list[Any] = []  # units in flight when a worker died
         try:
             while pending:
@@ -164,6 +196,7 @@ class ProcessExecutor:
                     if fail_fast and not out.ok:
                         return
                 if broken:
+                    self._stop_if_interrupted()
                     # every unit still pending died with the pool: rerun them one by one in a
                     # fresh pool so the one that kills its worker is named, not its neighbours
                     suspects += list(pending.values())
@@ -184,8 +217,16 @@ class ProcessExecutor:
         try:
             return pool.submit(call_unit, fn, item).result()
         except BrokenProcessPool as exc:
+            self._stop_if_interrupted()
             self.close()
             return Outcome(item, error=f"worker process died (killed or crashed: {exc})")
+
+    def _stop_if_interrupted(self) -> None:
+        """A pool that broke after a Ctrl-C came broke because of it: its workers got the
+        signal too. Raise the KeyboardInterrupt the command may have lost, rather than
+        rerunning units or blaming one of them."""
+        if _LAST_SIGINT[0] >= self._started:
+            raise KeyboardInterrupt
 
     def close(self) -> None:
         if self._pool is not None:

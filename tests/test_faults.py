@@ -90,6 +90,49 @@ def _running(pid: int) -> bool:
         return False
 
 
+def _kill_idle_workers(ex: ProcessExecutor) -> None:
+    """SIGKILL the pool's (idle) workers and wait until they are gone."""
+    import signal
+
+    workers = _children(os.getpid())
+    assert workers, "the pool has no workers"
+    for pid in workers:
+        os.kill(pid, signal.SIGKILL)
+    deadline = time.monotonic() + 30
+    while any(map(_running, workers)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)  # the pool's manager thread notices its dead workers
+
+
+@pytest.mark.timeout(300)
+def test_a_pool_broken_between_maps_recovers_unless_a_ctrl_c_broke_it():
+    """Workers killed while the pool idles between two stages (the OOM killer): the next map
+    starts a fresh pool rather than failing the command with BrokenProcessPool. Killed after a
+    Ctrl-C (which reaches them from a terminal too), even when the command's own
+    KeyboardInterrupt was lost (CI saw it swallowed in a weakref callback, the command then
+    exited 1 with BrokenProcessPool instead of 130): the next map raises KeyboardInterrupt."""
+    import signal
+
+    from cograsp import executors
+
+    ex = ProcessExecutor(2)
+    try:
+        assert sorted(o.value for o in ex.map(exit_on_bad, ["a", "b"])) == ["A", "B"]
+        _kill_idle_workers(ex)
+        assert sorted(o.value for o in ex.map(exit_on_bad, ["c", "d"])) == ["C", "D"]
+        # the pool put its Ctrl-C handler in place (Python's default otherwise)
+        assert signal.getsignal(signal.SIGINT) is executors._note_sigint
+        with pytest.raises(KeyboardInterrupt):  # the handler, as the signal would run it
+            executors._note_sigint(signal.SIGINT, None)
+        _kill_idle_workers(ex)
+        with pytest.raises(KeyboardInterrupt):
+            list(ex.map(exit_on_bad, ["e", "f"]))
+    finally:
+        ex.close()
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        executors._LAST_SIGINT[0] = float("-inf")
+
+
 def mark_and_sleep(path: str) -> None:
     """A unit that says it started (a marker file), then outlasts any test."""
     Path(path).touch()
