@@ -162,6 +162,8 @@ class ProcessExecutor:
 
     def map(self, fn: Callable[[Any], Any], items: Iterable[Any], fail_fast: bool = False) -> Iterator[Outcome]:
         items = list(items)
+        if self._pool is not None:  # a Ctrl-C whose KeyboardInterrupt was lost since the last map
+            self._stop_if_interrupted()
         if len(items) <= 1:
             # no pool to start for one unit; results are identical (threads pinned either way).
             # One worker still gets a pool of one: the same code path as N workers (a worker

@@ -110,7 +110,8 @@ def test_a_pool_broken_between_maps_recovers_unless_a_ctrl_c_broke_it():
     starts a fresh pool rather than failing the command with BrokenProcessPool. Killed after a
     Ctrl-C (which reaches them from a terminal too), even when the command's own
     KeyboardInterrupt was lost (CI saw it swallowed in a weakref callback, the command then
-    exited 1 with BrokenProcessPool instead of 130): the next map raises KeyboardInterrupt."""
+    exited 1 with BrokenProcessPool instead of 130): the next map raises KeyboardInterrupt,
+    whatever its size."""
     import signal
 
     from cograsp import executors
@@ -127,6 +128,8 @@ def test_a_pool_broken_between_maps_recovers_unless_a_ctrl_c_broke_it():
         _kill_idle_workers(ex)
         with pytest.raises(KeyboardInterrupt):
             list(ex.map(exit_on_bad, ["e", "f"]))
+        with pytest.raises(KeyboardInterrupt):  # a one-unit stage runs in-process, and stops too
+            list(ex.map(exit_on_bad, ["g"]))
     finally:
         ex.close()
         signal.signal(signal.SIGINT, signal.default_int_handler)
