@@ -3,6 +3,7 @@
     python benchmarks/infer.py --run runs/demo [--views 1] [--robot-grasps 200] [--hands 4]
     python benchmarks/infer.py --run runs/demo --hand-steps 150,80   # side by side
     python benchmarks/infer.py --run runs/demo --score-all           # side by side
+    python benchmarks/infer.py --run runs/demo --hand-batches 16x2,32x1   # side by side
 
 For every scene of the run (``RUN/scenes/*``; the main job renders two at 640 x 480), its first
 ``--views`` views and every object of the scene with at least ``--min-pixels`` visible pixels,
@@ -18,9 +19,12 @@ clock on this machine as it is (torch's default threads); run it on a quiet mach
 median hand, scoring and total seconds, the hands accepted in all, and the ratio of the
 medians to the first cap's: a comparison measured side by side in one run. ``--score-all``
 compares the same way the net scoring every candidate (``INFER_SCORE_ALL``, as datasets do)
-with scoring only the quality gate's (infer's default; the same ranking). ``--region-models``
-compares the region predictors: the mesh one (``region_net.pt``, ``region.model`` set to it)
-against infer's default for a learned completion, the camera one (``region_net_camera.pt``).
+with scoring only the quality gate's (infer's default; the same ranking).
+``--hand-batches 16x2,32x1`` compares hands optimised per round x rounds at most
+(``INFER_HAND_BATCH``, ``INFER_HAND_ROUNDS``). Every comparison says whether each variant's
+ranked grasps are identical to the first's, frame by frame. ``--region-models`` compares the
+region predictors: the mesh one (``region_net.pt``, ``region.model`` set to it) against
+infer's default for a learned completion, the camera one (``region_net_camera.pt``).
 """
 
 from __future__ import annotations
@@ -66,6 +70,7 @@ def compare(scenes, args, ckpt, cfg, variants: list[tuple[str, dict[str, object]
     names = sorted({k for _, v in variants for k in v})
     saved = {k: getattr(infer_module, k) for k in names}
     rows: dict[str, list[tuple[float, float, float, int]]] = {label: [] for label, _ in variants}
+    outputs: dict[str, list[np.ndarray]] = {label: [] for label, _ in variants}
     try:
         first = scene_frame(*frames[0][:3])
         infer_frame(first, checkpoint=ckpt, cfg=cfg, n_hands=args.hands, seed=1)  # warm the caches
@@ -78,6 +83,7 @@ def compare(scenes, args, ckpt, cfg, variants: list[tuple[str, dict[str, object]
                                   n_hands=args.hands, seed=key)
                 t = inf.timings
                 rows[label].append((t["hands_s"], t["score_s"], t["total_s"], int(inf.info["n_hands"])))
+                outputs[label].append(inf.poses()[inf.ranking])
                 print(f"{scene.name} v{view} {oid:28s} {label:14s} hands {t['hands_s']:6.2f} s  "
                       f"score {t['score_s']:6.2f} s  total {t['total_s']:6.2f} s  "
                       f"hands accepted {rows[label][-1][3]}", flush=True)
@@ -85,13 +91,16 @@ def compare(scenes, args, ckpt, cfg, variants: list[tuple[str, dict[str, object]
         for k, v in saved.items():
             setattr(infer_module, k, v)
     base = variants[0][0]
+    same = {label: all(a.shape == b.shape and np.array_equal(a, b)
+                       for a, b in zip(outputs[label], outputs[base], strict=True)) for label in rows}
     med = {label: [statistics.median(r[i] for r in rows[label]) for i in range(3)] for label in rows}
     for label in rows:
         h, sc, tot = med[label]
         print(f"{label:14s}: median hands {h:.2f} s ({h / med[base][0]:.2f}x), score {sc:.2f} s "
               f"({sc / max(med[base][1], 1e-9):.2f}x), total {tot:.2f} s ({tot / med[base][2]:.2f}x), "
               f"max total {max(r[2] for r in rows[label]):.2f} s, hands accepted "
-              f"{sum(r[3] for r in rows[label])} of {args.hands * len(frames)}")
+              f"{sum(r[3] for r in rows[label])} of {args.hands * len(frames)}, ranked grasps "
+              f"{'identical to' if same[label] else 'DIFFERENT from'} {base!r}'s")
 
 
 def main() -> None:
@@ -106,6 +115,8 @@ def main() -> None:
     parser.add_argument("--hand-steps", default="", help="compare these caps on the hand steps, e.g. 150,80")
     parser.add_argument("--score-all", action="store_true",
                         help="compare scoring every candidate with scoring the quality gate's only")
+    parser.add_argument("--hand-batches", default="",
+                        help="compare hands per round x rounds at most, e.g. 16x2,32x1")
     parser.add_argument("--region-models", action="store_true",
                         help="compare the mesh region predictor with the camera one (infer's default)")
     args = parser.parse_args()
@@ -118,6 +129,16 @@ def main() -> None:
     if args.hand_steps:
         compare(scenes, args, ckpt, cfg, [(f"steps {c}", {"INFER_HAND_STEPS": int(c)})
                                           for c in args.hand_steps.split(",")])
+        return
+    if args.hand_batches:
+        variants = []
+        for spec in args.hand_batches.split(","):
+            batch, _, rounds = spec.partition("x")
+            if not (batch.isdigit() and rounds.isdigit() and int(batch) > 0 and int(rounds) > 0):
+                parser.error(f"--hand-batches: {spec!r} is not BATCHxROUNDS, e.g. 16x2")
+            variants.append((f"{batch} x {rounds}", {"INFER_HAND_BATCH": int(batch),
+                                                     "INFER_HAND_ROUNDS": int(rounds)}))
+        compare(scenes, args, ckpt, cfg, variants)
         return
     if args.region_models:
         from cograsp.training.affordance import shipped_model_path

@@ -59,6 +59,9 @@ MAX_DEPTH_M = 10.0  # a median masked depth above this is not metres (likely mil
 MIN_DEPTH_M = 0.05
 MAX_PNG_METRES = 10  # a 16-bit depth PNG whose largest value is at most this holds metres, not mm
 INFER_HAND_ROUNDS = 2  # hand synthesis rounds at most (hands.rounds is for datasets)
+INFER_HAND_BATCH = 16  # hands optimised per round at least (4 per hand asked for if more);
+# one round of 32 was 0.94x the total in 0.82x the hand time (benchmarks/infer.py
+# --hand-batches 16x2,32x1, BENCHMARKS.md), not taken: it changes every camera-fed table
 INFER_HAND_STEPS = 80  # Adam steps per hand round at most (hands.steps, 150, is for datasets):
 # on the main job's 8 scene frames 80 steps accepted as many hands as 150 (19 vs 18 of 32)
 # in 0.53x the hand time, side by side (benchmarks/infer.py --hand-steps; BENCHMARKS.md)
@@ -619,7 +622,7 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
         steps=min(h.steps, INFER_HAND_STEPS),
         # a robot waits for these: a small batch and at most INFER_HAND_ROUNDS rounds; with no
         # hand accepted the candidates are ranked by quality (info ranked_by says so)
-        batch=min(h.batch, max(16, 4 * n_hands)), rounds=min(h.rounds, INFER_HAND_ROUNDS))
+        batch=min(h.batch, max(INFER_HAND_BATCH, 4 * n_hands)), rounds=min(h.rounds, INFER_HAND_ROUNDS))
     timings["hands_s"] = time.perf_counter() - t
 
     # 7. robot candidates from the cloud, against the cloud, the table and the clutter
