@@ -116,6 +116,9 @@ def test_a_pool_broken_between_maps_recovers_unless_a_ctrl_c_broke_it():
 
     from cograsp import executors
 
+    before = signal.getsignal(signal.SIGINT)
+    # Python's default, whatever this session inherited (a background job ignores SIGINT)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     ex = ProcessExecutor(2)
     try:
         assert sorted(o.value for o in ex.map(exit_on_bad, ["a", "b"])) == ["A", "B"]
@@ -132,7 +135,7 @@ def test_a_pool_broken_between_maps_recovers_unless_a_ctrl_c_broke_it():
             list(ex.map(exit_on_bad, ["g"]))
     finally:
         ex.close()
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGINT, before)
         executors._LAST_SIGINT[0] = float("-inf")
 
 
