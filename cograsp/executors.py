@@ -226,14 +226,17 @@ class ProcessExecutor:
     def _stop_if_interrupted(self) -> None:
         """A pool that broke after a Ctrl-C came broke because of it: its workers got the
         signal too. Raise the KeyboardInterrupt the command may have lost, rather than
-        rerunning units or blaming one of them."""
+        rerunning units or blaming one of them. The pool is shut down first, so this fires
+        once per Ctrl-C: a caller that caught the interrupt gets a fresh pool next time."""
         if _LAST_SIGINT[0] >= self._started:
+            self.close()
             raise KeyboardInterrupt
 
     def close(self) -> None:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+            self._started = float("inf")
 
 
 def make_executor(name: str, workers: int = 0, address: str | None = None) -> Any:

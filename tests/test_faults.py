@@ -111,7 +111,7 @@ def test_a_pool_broken_between_maps_recovers_unless_a_ctrl_c_broke_it():
     Ctrl-C (which reaches them from a terminal too), even when the command's own
     KeyboardInterrupt was lost (CI saw it swallowed in a weakref callback, the command then
     exited 1 with BrokenProcessPool instead of 130): the next map raises KeyboardInterrupt,
-    whatever its size."""
+    whatever its size, once."""
     import signal
 
     from cograsp import executors
@@ -129,10 +129,15 @@ def test_a_pool_broken_between_maps_recovers_unless_a_ctrl_c_broke_it():
         with pytest.raises(KeyboardInterrupt):  # the handler, as the signal would run it
             executors._note_sigint(signal.SIGINT, None)
         _kill_idle_workers(ex)
-        with pytest.raises(KeyboardInterrupt):
-            list(ex.map(exit_on_bad, ["e", "f"]))
         with pytest.raises(KeyboardInterrupt):  # a one-unit stage runs in-process, and stops too
-            list(ex.map(exit_on_bad, ["g"]))
+            list(ex.map(exit_on_bad, ["e"]))
+        # once per Ctrl-C: a caller that caught it gets a fresh pool
+        assert sorted(o.value for o in ex.map(exit_on_bad, ["f", "g"])) == ["F", "G"]
+        # the next Ctrl-C stops that fresh pool too, before its dying worker is blamed
+        with pytest.raises(KeyboardInterrupt):
+            executors._note_sigint(signal.SIGINT, None)
+        with pytest.raises(KeyboardInterrupt):
+            list(ex.map(exit_on_bad, ["h", "bad"]))
     finally:
         ex.close()
         signal.signal(signal.SIGINT, before)
