@@ -149,7 +149,7 @@ class ProcessExecutor:
     def __init__(self, workers: int = 0):
         self.workers = workers or os.cpu_count() or 1
         self._pool: ProcessPoolExecutor | None = None
-        self._started = float("inf")  # when the pool's workers were started
+        self._started = float("inf")  # when the pool's workers were started (inf: no pool)
 
     def _ensure(self) -> ProcessPoolExecutor:
         if self._pool is None:
@@ -162,8 +162,7 @@ class ProcessExecutor:
 
     def map(self, fn: Callable[[Any], Any], items: Iterable[Any], fail_fast: bool = False) -> Iterator[Outcome]:
         items = list(items)
-        if self._pool is not None:  # a Ctrl-C whose KeyboardInterrupt was lost since the last map
-            self._stop_if_interrupted()
+        self._stop_if_interrupted()  # a Ctrl-C whose KeyboardInterrupt was lost since the last map
         if len(items) <= 1:
             # no pool to start for one unit; results are identical (threads pinned either way).
             # One worker still gets a pool of one: the same code path as N workers (a worker

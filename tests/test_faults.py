@@ -90,8 +90,8 @@ def _running(pid: int) -> bool:
         return False
 
 
-def _kill_idle_workers(ex: ProcessExecutor) -> None:
-    """SIGKILL the pool's (idle) workers and wait until they are gone."""
+def _kill_idle_workers() -> None:
+    """SIGKILL this process's (idle) pool workers and wait until they are gone."""
     import signal
 
     workers = _children(os.getpid())
@@ -122,13 +122,13 @@ def test_a_pool_broken_between_maps_recovers_unless_a_ctrl_c_broke_it():
     ex = ProcessExecutor(2)
     try:
         assert sorted(o.value for o in ex.map(exit_on_bad, ["a", "b"])) == ["A", "B"]
-        _kill_idle_workers(ex)
+        _kill_idle_workers()
         assert sorted(o.value for o in ex.map(exit_on_bad, ["c", "d"])) == ["C", "D"]
         # the pool put its Ctrl-C handler in place (Python's default otherwise)
         assert signal.getsignal(signal.SIGINT) is executors._note_sigint
         with pytest.raises(KeyboardInterrupt):  # the handler, as the signal would run it
             executors._note_sigint(signal.SIGINT, None)
-        _kill_idle_workers(ex)
+        _kill_idle_workers()
         with pytest.raises(KeyboardInterrupt):  # a one-unit stage runs in-process, and stops too
             list(ex.map(exit_on_bad, ["e"]))
         # once per Ctrl-C: a caller that caught it gets a fresh pool
