@@ -2,6 +2,7 @@
 
     python benchmarks/diagnose.py --run RUN [--objects a,b] [--rules] [--json FILE]
     python benchmarks/diagnose.py --run RUN --camera [--nets shipped,other.pt] [--set K=V] [--json FILE]
+    python benchmarks/diagnose.py --run RUN --ceiling [--p 2] [--trials T --workers 2 --max-checked 200]
 
 Reads what `cograsp check` wrote for the K random candidates of each object
 (``picks_candidates.h5``) beside the labels, the hands and the selection, and prints, per test
@@ -48,6 +49,17 @@ CoGrasp picks' stability and the *both* rates oracle-fed → camera from the tab
 ``--set`` overrides the run's config for the reruns (e.g. ``complete.view_normals=true``: then
 the run's table must come from an ``evaluate scenes`` with the same setting).
 
+``--ceiling`` asks what *any* selection could reach, from ``robot.h5`` alone (a run after
+``cograsp robot-grasps`` is enough): per object, how many of all m candidates keep 1 cm off
+the human grasp region (``region_clear``, which *both* requires), so the most *both* any P of
+them can give, ``min(clear, P) / P``, pooled like Table 2 (``region_ceiling``, the note Table 2
+prints). With ``--trials T`` the clear candidates are pick-checked too (no hands unless the
+run has ``hands.h5``: a looser bound), and the bound tightens to the oracle over all of them;
+objects with more than ``--max-checked`` clear candidates keep the geometric ceiling::
+
+    cograsp robot-grasps --run R --objects 'ycb/*'
+    python benchmarks/diagnose.py --run R --ceiling --trials 10 --workers 2 --max-checked 150
+
 AUROC is computed within each object (candidates of different objects are not ranked against
 each other) and averaged over the objects where both classes occur; "n/a" where none does.
 """
@@ -55,6 +67,7 @@ each other) and averaged over the objects where both classes occur; "n/a" where 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -117,6 +130,97 @@ def diagnose(run: Path, objects: list[str] | None = None) -> dict:
               if key not in ("free", "both")}
     table2 = json.loads((run / "reports" / "table2.json").read_text()) if (run / "reports" / "table2.json").is_file() else None
     return {"objects": rows, "auroc": pooled, "table2": table2}
+
+
+def ceiling(run: Path, objects: list[str] | None = None, p: int = 2, trials: int = 0,
+            workers: int = 1, max_checked: int = 200) -> dict:
+    """The most *both* that any selection of ``p`` grasps from each object's robot candidates
+    can reach, from ``robot.h5`` alone (no selection, labels or checks needed).
+
+    *both* needs the gripper to keep 1 cm off the human grasp region (``region_clear``, at the
+    grasp's nominal pose, as Table 2), so per object no selection passes more than
+    ``min(clear, P) / P`` of its picks (:func:`~cograsp.labelers.picks.region_ceiling`; P =
+    ``min(p, m)``, as a selection keeps; ``clear`` the candidates that keep off the region, an
+    object without a region: every candidate). Pooled like Table 2: objects weighted by P. With ``trials`` > 0 the clear candidates
+    are also pick-checked under that many trials (the object's hands from ``hands.h5`` where
+    the run has them, else none, which can only raise the bound), and the bound tightens to
+    the two oracles of Table 2 over **all** m candidates: the best ``p`` by the same trials
+    (optimistic) and by the other trials (held out). A candidate that is not clear fails
+    *both* in every trial, so leaving it unchecked changes neither oracle. An object with more
+    than ``max_checked`` clear candidates is not checked (its bound stays the clear ceiling:
+    ``bound`` is the oracle where checked, else the clear ceiling; pooled over the objects
+    with candidates, an upper bound on Table 2's *both* for any selection of these candidates)."""
+    from cograsp.labelers.picks import PickResults, bound_rows, region_ceiling, region_clear
+    from cograsp.records import ObjectRecord
+    from cograsp.run import RunFolder
+    from cograsp.store import read_file
+
+    folder = RunFolder(run)
+    objects = objects or sorted(folder.units("robot"))
+    jobs = []
+    for oid in objects:
+        robot, _ = read_file(folder.path(oid, "robot"), "robot")
+        rec = ObjectRecord.load(folder.path(oid, "object"))
+        rec = dataclasses.replace(rec, world_from_object=robot["world_from_object"])
+        clear = region_clear(rec, robot["poses"], robot["openings"]) if len(robot["poses"]) else np.zeros(0, bool)
+        hand_mesh = None
+        if trials and folder.path(oid, "hands").is_file():
+            hands, _ = read_file(folder.path(oid, "hands"), "hands")
+            hand_mesh = (hands["vertices"], hands["faces"]) if len(hands["vertices"]) else None
+        jobs.append((oid, rec, robot, clear, hand_mesh))
+
+    checked: dict[str, PickResults] = {}
+    if trials:
+        todo = [j for j in jobs if 0 < j[3].sum() <= max_checked]
+        if workers > 1:
+            from concurrent.futures import ProcessPoolExecutor
+
+            with ProcessPoolExecutor(workers) as pool:
+                checked = dict(zip([j[0] for j in todo], pool.map(_simulate_job, todo, [trials] * len(todo)),
+                                   strict=True))
+        else:
+            checked = {j[0]: _simulate_job(j, trials) for j in todo}
+    sizes = {j[0]: min(p, len(j[3])) for j in jobs}  # P per object, as a selection keeps
+    ceil = region_ceiling({j[0]: j[3] for j in jobs}, sizes)
+    rows = []
+    for oid, rec, _robot, clear, _ in jobs:
+        e = ceil["objects"].get(oid, {"ceiling": float("nan")})
+        row = {"object_id": oid, "region": bool(np.asarray(rec.region_mask, bool).any()),
+               "candidates": len(clear), "clear": int(clear.sum()), "size": sizes[oid],
+               "ceiling_clear": e["ceiling"], "bound": e["ceiling"]}
+        if trials and sizes[oid]:
+            row.update(clear_stable=float("nan"), clear_both=float("nan"))
+            if oid in checked and checked[oid].shape[0]:
+                r = checked[oid]
+                k = min(sizes[oid], r.shape[0])
+                bounds, _ = bound_rows({oid: r}, {oid: k})
+                # fewer clear candidates than P: the other picks cannot leave the region free
+                row["oracle"] = float(bounds["oracle"][oid].both.mean()) * k / sizes[oid]
+                row["oracle_held_out"] = float(bounds["oracle-held-out"][oid].both.mean()) * k / sizes[oid]
+                row["clear_stable"] = float(r.stable_samples().mean()) if r.stable_samples().size else float("nan")
+                row["clear_both"] = float(r.both.mean())
+                row["bound"] = row["oracle"]
+            elif row["clear"] == 0:
+                row["oracle"] = row["oracle_held_out"] = 0.0
+            else:  # not checked: only the clear ceiling is known
+                row["oracle"] = row["oracle_held_out"] = float("nan")
+        rows.append(row)
+    scored = [r for r in rows if r["size"]]
+    weight = sum(r["size"] for r in scored)
+    pooled = {"ceiling_clear": ceil["overall"],
+              "bound": sum(r["bound"] * r["size"] for r in scored) / weight if weight else float("nan")}
+    return {"objects": rows, "pooled": pooled, "p": p, "trials": trials, "no_clear_candidate": ceil["none_clear"]}
+
+
+def _simulate_job(job, trials: int):
+    """Pick checks of one object's clear candidates (a process-pool unit of :func:`ceiling`)."""
+    from cograsp.labelers.picks import check_picks
+    from cograsp.seeds import rng_for
+
+    oid, rec, robot, clear, hand_mesh = job
+    rows = np.flatnonzero(clear)
+    return check_picks(rec, robot["poses"][rows], robot["openings"][rows], hand_mesh,
+                       rng_for(0, oid, "ceiling/trials"), trials=trials)
 
 
 RULE_SHARES = (0.1, 0.25, 0.5, 1.0)
@@ -303,6 +407,10 @@ def _fmt(x: float) -> str:
     return "n/a" if x != x else f"{x:.3f}"
 
 
+def _pct0(x: float) -> str:
+    return "not checked" if x != x else f"{100 * x:.0f} %"
+
+
 def _fmt2(x: float) -> str:
     return "—" if x != x else f"{x:.2f}"
 
@@ -319,7 +427,38 @@ def main(argv: list[str] | None = None) -> int:
                     help="--camera: comma-separated pruning nets whose top 2 to score (shipped or a .pt)")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                     help="--camera: a config override on top of the run's (e.g. complete.view_normals=true)")
+    ap.add_argument("--ceiling", action="store_true",
+                    help="instead: the most *both* any selection of --p grasps from the run's robot candidates can "
+                         "reach (robot.h5 alone; with --trials T the clear candidates are also pick-checked)")
+    ap.add_argument("--p", type=int, default=2, help="--ceiling: grasps selected per object (Table 2's P)")
+    ap.add_argument("--trials", type=int, default=0, help="--ceiling: pick trials per clear candidate (0: none)")
+    ap.add_argument("--workers", type=int, default=1, help="--ceiling --trials: processes for the pick checks")
+    ap.add_argument("--max-checked", type=int, default=200,
+                    help="--ceiling --trials: objects with more clear candidates keep the clear ceiling unchecked")
     a = ap.parse_args(argv)
+    if a.ceiling:
+        d = ceiling(a.run, a.objects.split(",") if a.objects else None, a.p, a.trials, a.workers, a.max_checked)
+        sim = a.trials > 0
+        print("| object | region | candidates | keep 1 cm off the region | ceiling (clear) |"
+              + (" clear: stable | clear: both | oracle | oracle, held-out trials | bound |" if sim else ""))
+        print("|---|---|---|---|---|" + ("---|---|---|---|---|" if sim else ""))
+        for r in d["objects"]:
+            cells = (f"| {r['object_id']} | {'yes' if r['region'] else 'anywhere'} | {r['candidates']} | "
+                     f"{r['clear']} | {_pct0(r['ceiling_clear']) if r['size'] else '—'} |")
+            if sim and not r["size"]:
+                cells += " no grasp fits |" * 5
+            elif sim:
+                cells += (f" {_fmt2(r['clear_stable'])} | {_fmt2(r['clear_both'])} | {_pct0(r['oracle'])} | "
+                          f"{_pct0(r['oracle_held_out'])} | {_pct0(r['bound'])} |")
+            print(cells)
+        pooled = d["pooled"]
+        print(f"| **all** ({sum(1 for r in d['objects'] if r['size'])} with candidates) | | | | "
+              f"**{100 * pooled['ceiling_clear']:.1f} %** |"
+              + f" | | | | **{100 * pooled['bound']:.1f} %** |" * sim)
+        print(f"\nno candidate keeps off the region: {', '.join(d['no_clear_candidate']) or 'none'}")
+        if a.json:
+            a.json.write_text(json.dumps(d, indent=2, default=float))
+        return 0
     if a.camera:
         nets = [n.strip() for n in a.nets.split(",") if n.strip()]
         d = camera_stages(a.run, nets, sets=a.sets)

@@ -154,7 +154,7 @@ def picks_report(run: RunFolder, out_dir: Path | None = None,
     Writes ``table2.md`` and ``table2.json`` in ``out_dir`` (default ``<run>/reports``), both
     naming the objects used. Returns (markdown path, json path, {method: summary}).
     """
-    from cograsp.labelers.picks import PickResults, table2
+    from cograsp.labelers.picks import PickResults, region_clear, table2
 
     have = {kind: set(run.units(kind)) for kind in ("picks", "picks_baseline", "picks_candidates")}
     ids = sorted(have["picks"]) if objects is None else list(dict.fromkeys(objects))
@@ -171,7 +171,7 @@ def picks_report(run: RunFolder, out_dir: Path | None = None,
         return PickResults.from_arrays(arrays, {**attrs, "object_id": oid})
 
     results: dict[str, dict[str, PickResults]] = {m: {} for m, _ in METHOD_KINDS}
-    candidates, categories, unchecked = {}, {}, {}
+    candidates, categories, unchecked, clear = {}, {}, {}, {}
     for oid in ids:
         loaded = {m: load(oid, kind) for m, kind in METHOD_KINDS}
         if loaded["cograsp"].shape[0] == 0:  # no grasp to check
@@ -183,7 +183,10 @@ def picks_report(run: RunFolder, out_dir: Path | None = None,
             results[m][oid] = r
         if oid in have["picks_candidates"]:
             candidates[oid] = load(oid, "picks_candidates")
-        categories[oid] = read_file(run.path(oid, "object"), "object")[1]["category"]
+        rec = ObjectRecord.from_arrays(*read_file(run.path(oid, "object"), "object"))
+        categories[oid] = rec.category
+        robot, _ = read_file(run.path(oid, "robot"), "robot")
+        clear[oid] = region_clear(rec, robot["poses"], robot["openings"]) if len(robot["poses"]) else np.zeros(0, bool)
     if not categories:
         raise DataError(f"{run.root}: none of {', '.join(ids)} has a grasp to check "
                         f"({'; '.join(f'{o}: {w}' for o, w in unchecked.items())})")
@@ -191,7 +194,7 @@ def picks_report(run: RunFolder, out_dir: Path | None = None,
         nets = sorted({str(read_file(run.path(o, "selection"), "selection")[1].get("checkpoint", "?"))
                        for o in categories if run.path(o, "selection").is_file()})
         return table2(results, categories, Path(out_dir) if out_dir else run.reports,
-                      candidates=candidates, unchecked=unchecked, objects=ids, nets=nets)
+                      candidates=candidates, unchecked=unchecked, objects=ids, nets=nets, clear=clear)
     except ConfigError as exc:  # e.g. checks of one object under different trials
         raise DataError(f"{run.root}: {exc}; rerun `cograsp check --run {run.root} --force`") from None
 

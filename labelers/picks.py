@@ -1150,6 +1150,34 @@ def bound_rows(
     return rows, none_pass
 
 
+def region_ceiling(clear: Mapping[str, np.ndarray], sizes: Mapping[str, int]) -> dict[str, Any]:
+    """The most *leaves human grabbing portion* (hence *both*) that any selection can reach.
+
+    clear : object id -> (m,) bool, :func:`region_clear` of **all** the object's robot
+        candidates (not only the K checked ones)
+    sizes : object id -> P, the grasps a selection keeps (objects with P = 0 are skipped)
+    A pick leaves the portion free only if its grasp is clear (at the nominal pose, as the
+    checks measure it), so any P of an object's m candidates leave it free in at most
+    ``min(clear, P) / P`` of their picks, whatever the trials. Overall: pooled like Table 2's
+    rows, every object weighted by its P (the same trials per grasp). Returns {"overall":
+    rate, "objects": {id: {"candidates": m, "clear": n, "size": P, "ceiling": rate}},
+    "none_clear": [ids with candidates but none clear]}.
+    """
+    objects, num, den = {}, 0, 0
+    for oid in sorted(sizes):
+        p = int(sizes[oid])
+        if p <= 0:
+            continue
+        if oid not in clear:
+            raise ConfigError(f"region_ceiling: no candidates' region_clear for {oid}")
+        c = np.asarray(clear[oid], bool)
+        n = int(c.sum())
+        objects[oid] = {"candidates": int(len(c)), "clear": n, "size": p, "ceiling": min(n, p) / p}
+        num, den = num + min(n, p), den + p
+    return {"overall": num / den if den else float("nan"), "objects": objects,
+            "none_clear": [o for o, e in objects.items() if e["clear"] == 0]}
+
+
 def _pct(rate: Mapping[str, Any]) -> str:
     if not rate["n"]:
         return "–"
@@ -1188,6 +1216,7 @@ def write_table2(
     objects: Sequence[str] | None = None,
     no_passing: Mapping[str, str] | None = None,
     notes: Sequence[str] = (),
+    ceiling: Mapping[str, Any] | None = None,
 ) -> tuple[Path, Path]:
     """Write the paper's Table 2 as ``table2.md`` and ``table2.json`` in ``out_dir``.
 
@@ -1198,6 +1227,7 @@ def write_table2(
         listed in both files
     no_passing : object id -> description, objects where no checked candidate passes *both*
     notes : further lines for the markdown (and the json's ``notes``)
+    ceiling : :func:`region_ceiling` output, stored as the json's ``ceiling`` (None: absent)
     Tables: overall (one row per method), per category and per object (one row per method
     each); columns *leaves human grabbing portion*, *stable*, *both* and the sample counts.
     Returns (markdown path, json path).
@@ -1269,6 +1299,8 @@ def write_table2(
     doc = {"object_ids": used, "methods": list(methods), "labels": label, "counting": COUNTING,
            "rows": table, "objects": per_object, "unchecked": dict(unchecked or {}),
            "no_passing_candidate": dict(no_passing or {}), "notes": list(notes)}
+    if ceiling is not None:
+        doc["ceiling"] = dict(ceiling)
     js.write_text(json.dumps(doc, indent=2, default=float) + "\n")
     return md, js
 
@@ -1288,10 +1320,14 @@ def table2(
     unchecked: Mapping[str, str] | None = None,
     objects: Sequence[str] | None = None,
     nets: Sequence[str] = (),
+    clear: Mapping[str, np.ndarray] | None = None,
 ) -> tuple[Path, Path, dict[str, Any]]:
     """Table 2 from pick checks: summaries, the random and bound rows, the notes, the files.
 
     nets : the pruning nets CoGrasp's selections were made with, named in a note
+    clear : object id -> (m,) bool, :func:`region_clear` of all the object's robot candidates:
+        a note (and the json's ``ceiling``) gives :func:`region_ceiling`, the most any
+        selection of P of them could leave the portion free
 
     results : method ("cograsp", "robot-centric") -> object id -> PickResults; every method
         has the same objects, checked under the same trials
@@ -1332,6 +1368,17 @@ def table2(
         methods += list(BOUND_METHODS)
         no_passing = {o: f"{candidates[o].shape[0]} candidates x {candidates[o].shape[1]} trials"
                       for o in none_pass}
+    ceiling = None
+    if clear is not None:
+        ceiling = region_ceiling(clear, {o: results[first][o].shape[0] for o in categories})
+        e = ceiling["objects"]
+        kept = sum(v["clear"] for v in e.values())
+        notes.append(
+            f"Ceiling: any selection of P of all the robot candidates (not only the K checked) leaves the "
+            f"portion free in at most **{100 * ceiling['overall']:.1f} %** of the picks, so *both* cannot "
+            f"exceed it: {kept} of the {sum(v['candidates'] for v in e.values())} candidates keep 1 cm off "
+            "the region" + (f"; none does on {', '.join(ceiling['none_clear'])}" if ceiling["none_clear"] else "")
+            + ".")
     noiseless = sorted({o for m in methods for o in summary[m]["overall"]["without_noise"]})
     if noiseless:
         notes.append("Checked without execution noise: " + ", ".join(noiseless) + ". Their trials "
@@ -1339,5 +1386,5 @@ def table2(
                      "treat shared dynamics as independent samples and are too narrow.")
     md, js = write_table2(summary, out_dir, methods, unchecked=unchecked,
                           objects=list(objects) if objects is not None else None,
-                          no_passing=no_passing, notes=notes)
+                          no_passing=no_passing, notes=notes, ceiling=ceiling)
     return md, js, summary

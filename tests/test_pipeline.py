@@ -539,6 +539,18 @@ def test_check_writes_candidates_and_table2_reports_the_named_objects(tiny_run, 
         assert json.loads(attrs["params"])["execution_noise"] == [0.002, 0.03]
     data = json.loads((tiny_run / "reports" / "table2.json").read_text())
     assert data["methods"] == ["cograsp", "robot-centric", "random", "candidates", "oracle", "oracle-held-out"]
+    # the ceiling counts every robot candidate of the object, and no row leaves more free
+    from cograsp.labelers.picks import region_clear
+
+    for oid, e in data["ceiling"]["objects"].items():
+        rec = ObjectRecord.load(folder.path(oid, "object"))
+        robot, _ = read_file(folder.path(oid, "robot"), "robot")
+        assert e["candidates"] == len(robot["poses"])
+        assert e["clear"] == int(region_clear(rec, robot["poses"], robot["openings"]).sum())
+        for m in data["methods"]:
+            assert data["objects"][oid][m]["region_free"]["rate"] <= e["ceiling"] + 1e-12, (oid, m)
+    for m in data["methods"]:
+        assert data["rows"]["overall"][m]["region_free"]["rate"] <= data["ceiling"]["overall"] + 1e-12, m
     # the pipeline checks and reports what its selecting net never saw: with the shipped net,
     # every object of the run (the run's own net would report its split's test objects, below)
     test = json.loads((tiny_run / "training" / "split.json").read_text())["test_objects"]

@@ -137,6 +137,32 @@ def test_random_candidates_and_oracle_rows(tmp_path):
     assert data["rows"]["overall"]["oracle"]["both"]["successes"] == 3
 
 
+def test_region_ceiling_bounds_any_selection_from_all_candidates(tmp_path):
+    # a: 5 candidates, 1 clear, P = 2 -> at most 1 of every 2 picks; b: P = 2, none clear -> 0;
+    # c: P = 1 (one grasp selected), 3 clear -> 1; d: P = 0, skipped
+    clear = {"a": np.array([0, 0, 1, 0, 0], bool), "b": np.zeros(4, bool), "c": np.array([1, 1, 1], bool),
+             "d": np.zeros(0, bool)}
+    c = picks.region_ceiling(clear, {"a": 2, "b": 2, "c": 1, "d": 0})
+    assert {o: e["ceiling"] for o, e in c["objects"].items()} == {"a": 0.5, "b": 0.0, "c": 1.0}
+    assert c["objects"]["a"] == {"candidates": 5, "clear": 1, "size": 2, "ceiling": 0.5}
+    # pooled by picks, as Table 2: (1 + 0 + 1) of (2 + 2 + 1) grasps per trial
+    assert math.isclose(c["overall"], 2 / 5) and c["none_clear"] == ["b"]
+    with pytest.raises(ConfigError, match="no candidates' region_clear for e"):
+        picks.region_ceiling(clear, {"e": 1})
+    # every selection of P of the candidates stays under it, whatever its trials: here the
+    # CoGrasp rows of a and b, with a's one clear grasp free in every trial
+    sel = {"a": table("a", np.ones((2, 3)), [[1, 1, 1], [0, 0, 0]]), "b": table("b", np.ones((2, 3)), np.zeros((2, 3)))}
+    md, js, summary = picks.table2({"cograsp": sel, "robot-centric": sel}, {"a": "tools", "b": "household"},
+                                   tmp_path, clear={"a": clear["a"], "b": clear["b"]})
+    assert summary["cograsp"]["overall"]["region_free"]["rate"] == 0.25
+    data = json.loads(js.read_text())
+    assert data["ceiling"]["overall"] == 0.25  # (1 + 0) of (2 + 2)
+    assert data["ceiling"]["objects"]["b"]["clear"] == 0
+    assert ("any selection of P of all the robot candidates (not only the K checked) leaves the portion free "
+            "in at most **25.0 %** of the picks") in md.read_text()
+    assert "1 of the 9 candidates keep 1 cm off the region; none does on b." in md.read_text()
+
+
 def test_checks_under_different_trials_are_refused(tmp_path):
     a = table("a", [[1, 1]], [[1, 1]])
     moved = table("a", [[1, 1]], [[1, 1]], yaw=[0.0, 0.3])
