@@ -934,8 +934,9 @@ def evaluate_picks(
 ) -> None:
     """Table 2 in simulation: per object, category and overall, 'leaves human grabbing
     portion', stability and both (the paper's success) with 95% Wilson intervals, for CoGrasp,
-    the robot-centric baseline, a random selection and the candidates / oracle bounds; writes
-    <run>/reports/table2.md and .json, which list the objects used."""
+    the robot-centric baseline, a random selection and the candidates / oracle bounds, and the
+    ceiling (the most any selection of all the robot candidates could leave the portion free);
+    writes <run>/reports/table2.md and .json, which list the objects used."""
     from cograsp.labelers.check_stage import picks_report
     from cograsp.training.stage import refuse_seen
 
