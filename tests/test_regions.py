@@ -198,9 +198,16 @@ def test_region_is_stable_under_rigid_transforms(ycb_id):
     exact = regions.region_mask(ycb_id, v, f)
     info = regions.region_info(ycb_id)
     assert exact.dtype == bool and exact.shape == (len(f),)
-    # The shipped scan hits the exact mask, and the description agrees with it.
-    assert regions._mesh_hash(v, f) == info["exact"]["mesh_sha256"]
+    # The mirror's scan is the annotated one, face for face, but maybe not in the pose it was
+    # annotated in (its README: code must not assume its frame; the cans were re-oriented):
+    # its hash then misses the exact mask and the description must find the same faces.
+    stored = regions._decode_mask(info["exact"])
+    assert stored.shape == exact.shape
+    if regions._mesh_hash(v, f) == info["exact"]["mesh_sha256"]:
+        np.testing.assert_array_equal(exact, stored)
     area = regions.face_areas(v, f)
+    assert area_iou(area, stored, exact) >= 0.98
+    exact = stored
     described = regions.apply_description(info["description"], regions.normalised_coordinates(v, f))
     assert area_iou(area, exact, described) >= 0.98
     rng = np.random.default_rng(abs(hash(ycb_id)) % 2**32)
