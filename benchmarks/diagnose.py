@@ -157,6 +157,8 @@ def ceiling(run: Path, objects: list[str] | None = None, p: int = 2, trials: int
 
     folder = RunFolder(run)
     objects = objects or sorted(folder.units("robot"))
+    cfg = folder.load_config()
+    seed = cfg.run.seed if cfg is not None else 0  # the run's seed: trials of its own
     jobs = []
     for oid in objects:
         robot, _ = read_file(folder.path(oid, "robot"), "robot")
@@ -167,7 +169,7 @@ def ceiling(run: Path, objects: list[str] | None = None, p: int = 2, trials: int
         if trials and folder.path(oid, "hands").is_file():
             hands, _ = read_file(folder.path(oid, "hands"), "hands")
             hand_mesh = (hands["vertices"], hands["faces"]) if len(hands["vertices"]) else None
-        jobs.append((oid, rec, robot, clear, hand_mesh))
+        jobs.append((oid, rec, robot, clear, hand_mesh, seed))
 
     checked: dict[str, PickResults] = {}
     if trials:
@@ -183,7 +185,7 @@ def ceiling(run: Path, objects: list[str] | None = None, p: int = 2, trials: int
     sizes = {j[0]: min(p, len(j[3])) for j in jobs}  # P per object, as a selection keeps
     ceil = region_ceiling({j[0]: j[3] for j in jobs}, sizes)
     rows = []
-    for oid, rec, _robot, clear, _ in jobs:
+    for oid, rec, _robot, clear, _, _ in jobs:
         e = ceil["objects"].get(oid, {"ceiling": float("nan")})
         row = {"object_id": oid, "region": bool(np.asarray(rec.region_mask, bool).any()),
                "candidates": len(clear), "clear": int(clear.sum()), "size": sizes[oid],
@@ -217,10 +219,10 @@ def _simulate_job(job, trials: int):
     from cograsp.labelers.picks import check_picks
     from cograsp.seeds import rng_for
 
-    oid, rec, robot, clear, hand_mesh = job
+    oid, rec, robot, clear, hand_mesh, seed = job
     rows = np.flatnonzero(clear)
     return check_picks(rec, robot["poses"][rows], robot["openings"][rows], hand_mesh,
-                       rng_for(0, oid, "ceiling/trials"), trials=trials)
+                       rng_for(seed, oid, "ceiling/trials"), trials=trials)
 
 
 RULE_SHARES = (0.1, 0.25, 0.5, 1.0)
