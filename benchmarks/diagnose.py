@@ -164,7 +164,7 @@ def ceiling(run: Path, objects: list[str] | None = None, p: int = 2, trials: int
         robot, _ = read_file(folder.path(oid, "robot"), "robot")
         rec = ObjectRecord.load(folder.path(oid, "object"))
         rec = dataclasses.replace(rec, world_from_object=robot["world_from_object"])
-        clear = region_clear(rec, robot["poses"], robot["openings"]) if len(robot["poses"]) else np.zeros(0, bool)
+        clear = region_clear(rec, robot["poses"], robot["openings"])
         hand_mesh = None
         if trials and folder.path(oid, "hands").is_file():
             hands, _ = read_file(folder.path(oid, "hands"), "hands")

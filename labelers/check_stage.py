@@ -186,7 +186,7 @@ def picks_report(run: RunFolder, out_dir: Path | None = None,
         rec = ObjectRecord.from_arrays(*read_file(run.path(oid, "object"), "object"))
         categories[oid] = rec.category
         robot, _ = read_file(run.path(oid, "robot"), "robot")
-        clear[oid] = region_clear(rec, robot["poses"], robot["openings"]) if len(robot["poses"]) else np.zeros(0, bool)
+        clear[oid] = region_clear(rec, robot["poses"], robot["openings"])
     if not categories:
         raise DataError(f"{run.root}: none of {', '.join(ids)} has a grasp to check "
                         f"({'; '.join(f'{o}: {w}' for o, w in unchecked.items())})")

@@ -1355,13 +1355,13 @@ def table2(
         raise ConfigError("table2: " + "; ".join(problems))
     summary = {m: summarise_picks(r, categories) for m, r in results.items()}
     methods, no_passing = list(results), {}
+    sizes = {o: results[first][o].shape[0] for o in categories}  # P per object
     notes = [f"CoGrasp's selections: pruning net {', '.join(f'`{n}`' for n in nets)}."] if nets else []
     without = [o for o in sorted(categories) if o not in candidates]
     if without:
         notes.append("No random, candidates or oracle rows: no candidate checks (picks_candidates.h5) "
                      f"for {', '.join(without)}; `cograsp check` adds them.")
     else:
-        sizes = {o: results[first][o].shape[0] for o in categories}
         rows, none_pass = bound_rows({o: candidates[o] for o in categories}, sizes)
         for m in BOUND_METHODS:
             summary[m] = summarise_picks(rows[m], categories)
@@ -1370,7 +1370,7 @@ def table2(
                       for o in none_pass}
     ceiling = None
     if clear is not None:
-        ceiling = region_ceiling(clear, {o: results[first][o].shape[0] for o in categories})
+        ceiling = region_ceiling(clear, sizes)
         e = ceiling["objects"]
         kept = sum(v["clear"] for v in e.values())
         notes.append(
