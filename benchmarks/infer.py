@@ -25,11 +25,15 @@ with scoring only the quality gate's (infer's default; the same ranking).
 ranked grasps are identical to the first's, frame by frame. ``--region-models`` compares the
 region predictors: the mesh one (``region_net.pt``, ``region.model`` set to it) against
 infer's default for a learned completion, the camera one (``region_net_camera.pt``).
+``--hand-parallel 1,2`` compares the hand rounds optimised one after the other with two side by
+side on threads (``INFER_HAND_PARALLEL``; the same hands). ``--field-workers 1,2`` compares the threads of the hand synthesis's cloud field
+(``cograsp.datagen.hand_grasps.CLOUD_QUERY_WORKERS``; the field is the same bit for bit).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import statistics
 from pathlib import Path
@@ -58,6 +62,13 @@ def frames_of(scenes, args):
     return out
 
 
+def _constant(name: str) -> tuple[object, str]:
+    """(module, attribute) of a variant's setting: ``NAME`` is :mod:`cograsp.infer`'s,
+    ``hand_grasps.NAME`` that of :mod:`cograsp.datagen.hand_grasps`."""
+    module, _, attr = name.rpartition(".")
+    return (importlib.import_module(f"cograsp.datagen.{module}") if module else infer_module), attr
+
+
 def compare(scenes, args, ckpt, cfg, variants: list[tuple[str, dict[str, object]]],
             configs: dict[str, object] | None = None) -> None:
     """Every frame once per variant (settings of :mod:`cograsp.infer`'s module constants, and
@@ -68,7 +79,7 @@ def compare(scenes, args, ckpt, cfg, variants: list[tuple[str, dict[str, object]
     if not frames:
         raise SystemExit("no object had enough visible pixels")
     names = sorted({k for _, v in variants for k in v})
-    saved = {k: getattr(infer_module, k) for k in names}
+    saved = {k: getattr(*_constant(k)) for k in names}
     rows: dict[str, list[tuple[float, float, float, int]]] = {label: [] for label, _ in variants}
     outputs: dict[str, list[np.ndarray]] = {label: [] for label, _ in variants}
     try:
@@ -78,7 +89,7 @@ def compare(scenes, args, ckpt, cfg, variants: list[tuple[str, dict[str, object]
             frame = scene_frame(scene, view, key)
             for label, settings in variants:
                 for k in names:
-                    setattr(infer_module, k, settings.get(k, saved[k]))
+                    setattr(*_constant(k), settings.get(k, saved[k]))
                 inf = infer_frame(frame, checkpoint=ckpt, cfg=configs.get(label, cfg),
                                   n_hands=args.hands, seed=key)
                 t = inf.timings
@@ -89,7 +100,7 @@ def compare(scenes, args, ckpt, cfg, variants: list[tuple[str, dict[str, object]
                       f"hands accepted {rows[label][-1][3]}", flush=True)
     finally:
         for k, v in saved.items():
-            setattr(infer_module, k, v)
+            setattr(*_constant(k), v)
     base = variants[0][0]
     same = {label: all(a.shape == b.shape and np.array_equal(a, b)
                        for a, b in zip(outputs[label], outputs[base], strict=True)) for label in rows}
@@ -117,6 +128,10 @@ def main() -> None:
                         help="compare scoring every candidate with scoring the quality gate's only")
     parser.add_argument("--hand-batches", default="",
                         help="compare hands per round x rounds at most, e.g. 16x2,32x1")
+    parser.add_argument("--hand-parallel", default="",
+                        help="compare hand rounds optimised side by side, e.g. 1,2 (INFER_HAND_PARALLEL)")
+    parser.add_argument("--field-workers", default="",
+                        help="compare the cloud field's threads, e.g. 1,2 (hand_grasps.CLOUD_QUERY_WORKERS)")
     parser.add_argument("--region-models", action="store_true",
                         help="compare the mesh region predictor with the camera one (infer's default)")
     args = parser.parse_args()
@@ -139,6 +154,14 @@ def main() -> None:
             variants.append((f"{batch} x {rounds}", {"INFER_HAND_BATCH": int(batch),
                                                      "INFER_HAND_ROUNDS": int(rounds)}))
         compare(scenes, args, ckpt, cfg, variants)
+        return
+    if args.hand_parallel:
+        compare(scenes, args, ckpt, cfg, [(f"parallel {p}", {"INFER_HAND_PARALLEL": int(p)})
+                                          for p in args.hand_parallel.split(",")])
+        return
+    if args.field_workers:
+        compare(scenes, args, ckpt, cfg, [(f"field x{w}", {"hand_grasps.CLOUD_QUERY_WORKERS": int(w)})
+                                          for w in args.field_workers.split(",")])
         return
     if args.region_models:
         from cograsp.training.affordance import shipped_model_path

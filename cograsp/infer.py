@@ -34,8 +34,10 @@ The settings are the pipeline's own config sections (``complete``, ``region``, `
 
 from __future__ import annotations
 
+import functools
 import json
 import math
+import os
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -62,6 +64,9 @@ INFER_HAND_ROUNDS = 2  # hand synthesis rounds at most (hands.rounds is for data
 INFER_HAND_BATCH = 16  # hands optimised per round at least (4 per hand asked for if more);
 # one round of 32 was 0.94x the total in 0.82x the hand time (benchmarks/infer.py
 # --hand-batches 16x2,32x1, BENCHMARKS.md), not taken: it changes every camera-fed table
+INFER_HAND_PARALLEL = 2  # hand rounds optimised side by side on threads (the hands are the same
+# as one after the other; a second round, when needed, is then nearly free on the second core:
+# benchmarks/infer.py --hand-parallel 1,2, BENCHMARKS.md)
 INFER_HAND_STEPS = 80  # Adam steps per hand round at most (hands.steps, 150, is for datasets):
 # on the main job's 8 scene frames 80 steps accepted as many hands as 150 (19 vs 18 of 32)
 # in 0.53x the hand time, side by side (benchmarks/infer.py --hand-steps; BENCHMARKS.md)
@@ -524,7 +529,6 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
     )
     from cograsp.datagen.gripper import gripper_points, load_gripper
     from cograsp.datagen.hand_grasps import hand_point_ids, synthesize_hand_grasps
-    from cograsp.datagen.hand_model import HandModel
     from cograsp.datagen.robot_grasps import sample_robot_grasps
     from cograsp.training.affordance import MIN_REGION_SHARE, load_region_model, predict_points
     from cograsp.training.select import quality_gate, select_grasps
@@ -612,7 +616,7 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
     # 6. predicted human grasps on the completed cloud
     t = step("synthesise hands")
     h = cfg.hands
-    hand_model = HandModel.default()
+    hand_model = default_hand_model()
     hands = synthesize_hand_grasps(
         hand_model, None, None, n_hands, rng, points=points, normals=normals,
         region_points=points[region] if region.any() else None, prior=h.prior,
@@ -622,7 +626,8 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
         steps=min(h.steps, INFER_HAND_STEPS),
         # a robot waits for these: a small batch and at most INFER_HAND_ROUNDS rounds; with no
         # hand accepted the candidates are ranked by quality (info ranked_by says so)
-        batch=min(h.batch, max(INFER_HAND_BATCH, 4 * n_hands)), rounds=min(h.rounds, INFER_HAND_ROUNDS))
+        batch=min(h.batch, max(INFER_HAND_BATCH, 4 * n_hands)), rounds=min(h.rounds, INFER_HAND_ROUNDS),
+        parallel_rounds=max(1, min(INFER_HAND_PARALLEL, os.cpu_count() or 1)))
     timings["hands_s"] = time.perf_counter() - t
 
     # 7. robot candidates from the cloud, against the cloud, the table and the clutter
@@ -688,6 +693,27 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
                      region_prob, region, hands, faces, robot, gripper, np.asarray(scores, np.float32),
                      np.asarray(pair_scores, np.float32), np.asarray(ranking, np.int64), timings, info,
                      depth=depth, intrinsics=intrinsics)
+
+
+def default_hand_model():
+    """``HandModel.default()`` (the user's MANO file or the open asset), loaded once per file
+    for the process: a robot calls infer frame after frame, and the per-model work the hand
+    synthesis caches on the model object (the hand's interior radii, 0.15-0.2 s) is then done
+    once. Keyed by the file's path, size and modification time, so a replaced file is read
+    again. infer only reads the model; callers that modify one (``.to()``) load their own."""
+    from cograsp.datagen.hand_asset import ensure_asset
+    from cograsp.datagen.hand_model import resolve_model_path
+
+    path = resolve_model_path() or ensure_asset()
+    st = Path(path).stat()
+    return _hand_model_of(str(Path(path).resolve()), st.st_size, st.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=2)
+def _hand_model_of(path: str, size: int, mtime_ns: int):
+    from cograsp.datagen.hand_model import HandModel
+
+    return HandModel.from_file(path)
 
 
 def _net_saw(checkpoint: Path, object_id: str) -> bool | None:

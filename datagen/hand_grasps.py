@@ -49,8 +49,11 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import os
+import threading
 import time
 import weakref
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -130,8 +133,9 @@ LIMIT_MARGIN = 0.03  # prototype angles are pulled this fraction of the range in
 CLOUD_PADDING_M = 0.02  # cloud SDF grid margin around the cloud's bounds
 CLOUD_MAX_POINTS = 600_000  # the cloud grid pitch grows until the grid fits
 CLOUD_NEIGHBOURS = 8  # nearest cloud points whose normals vote the sign
-CLOUD_QUERY_WORKERS = -1  # threads of the cloud field's neighbour queries (-1: all cores;
-# the result does not depend on it)
+CLOUD_QUERY_WORKERS = -1  # threads of the cloud field (-1: all cores; the result does not
+# depend on it): each takes chunks of CLOUD_CHUNK queries, their neighbour search and arithmetic
+CLOUD_CHUNK = 32_768  # queries per chunk (a chunk's (n, k, 3) arrays stay in cache)
 REGION_PITCH_M = 0.003  # region distance grid spacing (at least the SDF's pitch)
 TORCH_THREADS = 1  # torch threads inside synthesize_hand_grasps (restored on return): the
 # loop is many small ops, which extra threads slow down (0.015 s vs 0.55 s per batch step on
@@ -547,7 +551,8 @@ def optimisation_ids(model, n_points: int = 256, per_group: int = 48):
 
 
 def cloud_signed_distance(
-    points: np.ndarray, normals: np.ndarray, query: np.ndarray, tree: cKDTree | None = None
+    points: np.ndarray, normals: np.ndarray, query: np.ndarray, tree: cKDTree | None = None,
+    workers: int | None = None,
 ) -> np.ndarray:
     """Signed distance (n,) float64 (negative inside, metres) of ``query`` (n, 3) to the
     surface sampled by ``points`` (P, 3) with outward unit ``normals`` (P, 3).
@@ -556,22 +561,41 @@ def cloud_signed_distance(
     the magnitude is the point-to-plane distance of the nearest point where the query is
     within two cloud spacings of it, and the distance to the nearest point farther out.
     This per-point estimator is the reference that :func:`cloud_sdf` grids.
+
+    The queries are split into chunks of CLOUD_CHUNK, spread over ``workers`` threads
+    (default CLOUD_QUERY_WORKERS; -1: all cores): every query's arithmetic is its own, so the
+    result is bit for bit the same for any chunking and worker count (tested).
     """
     points = np.asarray(points, np.float64)
     normals = np.asarray(normals, np.float64)
     query = np.asarray(query, np.float64).reshape(-1, 3)
     tree = tree if tree is not None else cKDTree(points)
     k = min(CLOUD_NEIGHBOURS, len(points))
-    dist, near = tree.query(query, k=k, workers=CLOUD_QUERY_WORKERS)
-    dist, near = dist.reshape(len(query), k), near.reshape(len(query), k)
-    offset = query[:, None, :] - points[near]  # (n, k, 3)
-    along = np.einsum("nkc,nkc->nk", offset, normals[near])
-    weight = 1.0 / np.maximum(dist, 1e-6)
-    sign = np.where((along * weight).sum(axis=1) < 0, -1.0, 1.0)
     spacing = _cloud_spacing(points, tree)
-    plane = np.abs(along[:, 0])
-    magnitude = np.where(dist[:, 0] < 2.0 * spacing, plane, dist[:, 0])
-    return sign * magnitude
+    workers = CLOUD_QUERY_WORKERS if workers is None else int(workers)
+    if workers < 1:
+        workers = os.cpu_count() or 1
+    out = np.empty(len(query))
+
+    def chunk(start: int, tree_workers: int = 1) -> None:
+        q = query[start : start + CLOUD_CHUNK]
+        dist, near = tree.query(q, k=k, workers=tree_workers)
+        dist, near = dist.reshape(len(q), k), near.reshape(len(q), k)
+        offset = q[:, None, :] - points[near]  # (n, k, 3)
+        along = np.einsum("nkc,nkc->nk", offset, normals[near])
+        weight = 1.0 / np.maximum(dist, 1e-6)
+        sign = np.where((along * weight).sum(axis=1) < 0, -1.0, 1.0)
+        plane = np.abs(along[:, 0])
+        out[start : start + len(q)] = sign * np.where(dist[:, 0] < 2.0 * spacing, plane, dist[:, 0])
+
+    starts = range(0, len(query), CLOUD_CHUNK)
+    if workers == 1 or len(starts) == 1:  # one chunk: the tree's search on the workers
+        for start in starts:
+            chunk(start, workers)
+    else:  # numpy and the tree's search release the GIL: the chunks run side by side
+        with ThreadPoolExecutor(min(workers, len(starts))) as pool:
+            list(pool.map(chunk, starts))  # list(): re-raises a chunk's exception
+    return out
 
 
 def _cloud_spacing(points: np.ndarray, tree: cKDTree) -> float:
@@ -1403,6 +1427,7 @@ class _Problem:
         self.frames = torch.as_tensor(lim.frames, device=device).to(dt)
         self.sdf_time = 0.0
         self.sdf_points = 0
+        self._counting = threading.Lock()  # rounds may run on threads side by side
         self.cand_full = torch.as_tensor(ids[cand], device=device)  # (G, L) model vertex ids
         self.centre = torch.as_tensor(surface_samples.mean(axis=0), device=device).to(dt)
 
@@ -1413,8 +1438,9 @@ class _Problem:
     def query(self, pts: torch.Tensor) -> torch.Tensor:
         t0 = time.perf_counter()
         out = trilinear_torch(self.grid, self.origin, self.sdf.pitch, pts)
-        self.sdf_time += time.perf_counter() - t0
-        self.sdf_points += pts.numel() // 3
+        with self._counting:
+            self.sdf_time += time.perf_counter() - t0
+            self.sdf_points += pts.numel() // 3
         return out
 
     def local_axis(self, points: np.ndarray) -> np.ndarray:
@@ -1668,16 +1694,69 @@ class _Adam:
             p.sub_(lr * (m / c1) / ((v / c2).sqrt() + self.eps))
 
 
+class _Rounds:
+    """The optimisation batches of one synthesis, taken in order (:meth:`take`), ``parallel``
+    of them optimised at a time on threads (1: each when taken, on the caller's thread).
+
+    Batch i's initial state is drawn from ``rng`` right after batch i-1's, as one after the
+    other (nothing else draws between them), so a batch started ahead gives the hands it would
+    have given in its turn; :meth:`close` cancels the batches started ahead and not taken and
+    puts ``rng`` back where the last one taken left it, so every later draw of the caller is
+    that of a run one batch at a time. Torch ops release the GIL: two batches side by side
+    take about 0.6x the time of one after the other on 2 cores (docs/hand_grasps.md)."""
+
+    def __init__(self, problem: _Problem, rng: np.random.Generator, batch: int, steps: int,
+                 use_region: bool, betas_scale: float, rounds: int, parallel: int) -> None:
+        self.args = (problem, batch, steps, use_region, betas_scale)
+        self.rng, self.rounds = rng, rounds
+        self.parallel = max(1, min(int(parallel), rounds))
+        self.pool = (ThreadPoolExecutor(self.parallel, initializer=torch.set_num_threads,
+                                        initargs=(TORCH_THREADS,)) if self.parallel > 1 else None)
+        self.cancel = threading.Event()
+        self.ahead: list[tuple[Any, dict]] = []  # (future, rng state after its draws), in order
+        self.drawn = 0
+        self.state: dict | None = None  # rng state after the last batch taken
+
+    def take(self) -> dict:
+        problem, batch, steps, use_region, betas_scale = self.args
+        if self.pool is None:
+            return _optimise(problem, self.rng, batch, steps, use_region, betas_scale)
+        while self.drawn < self.rounds and len(self.ahead) < self.parallel:
+            init = _initialise(problem, self.rng, batch, betas_scale)
+            future = self.pool.submit(_optimise, problem, None, batch, steps, use_region,
+                                      init=init, cancel=self.cancel)
+            self.ahead.append((future, self.rng.bit_generator.state))
+            self.drawn += 1
+        future, self.state = self.ahead.pop(0)
+        return future.result()
+
+    def close(self) -> None:
+        if self.pool is None:
+            return
+        self.cancel.set()  # batches still running return at their next step
+        self.pool.shutdown(wait=True)
+        if self.ahead and self.state is not None:
+            self.rng.bit_generator.state = self.state
+        self.ahead = []
+
+
 def _optimise(
     problem: _Problem,
-    rng: np.random.Generator,
+    rng: np.random.Generator | None,
     b: int,
     steps: int,
     use_region: bool,
     betas_scale: float = 0.0,
+    *,
+    init: tuple | None = None,
+    cancel: threading.Event | None = None,
 ):
-    """One batch: initialise, run Adam, return numpy results of the final state."""
-    local0, rot0, transl0, proto, betas0 = _initialise(problem, rng, b, betas_scale)
+    """One batch: initialise (from ``rng``, or ``init``, :func:`_initialise`'s result drawn
+    beforehand), run Adam, return numpy results of the final state (None once ``cancel`` is
+    set: a round started ahead that is no longer needed)."""
+    if init is None:
+        init = _initialise(problem, rng, b, betas_scale)
+    local0, rot0, transl0, proto, betas0 = init
     dt, dev = problem.model.dtype, problem.device
     span = (problem.hi - problem.lo).cpu().double().numpy()
     frac = np.clip((local0 - problem.model.joint_limits.lower) / span, 1e-4, 1 - 1e-4)
@@ -1705,6 +1784,8 @@ def _optimise(
         return _capsule_samples(problem, pool, a, b_)
 
     for step in range(steps):
+        if cancel is not None and cancel.is_set():
+            return None
         scale = LR_FINAL + (1 - LR_FINAL) * 0.5 * (1 + math.cos(math.pi * step / max(steps, 1)))
         energy, _, rot, rots, trans = _energy(problem, logits, r6, transl, use_region, shaped, held)
         if problem.obj_samples is not None and step % CAPSULE_REFRESH == 0:
@@ -1794,6 +1875,7 @@ def synthesize_hand_grasps(
     batch: int = 64,
     rounds: int = 4,
     device: str = "cpu",
+    parallel_rounds: int = 1,
 ) -> HandGrasps:
     """``num`` hand grasps of one object in free space, where people hold it.
 
@@ -1834,6 +1916,9 @@ def synthesize_hand_grasps(
         normals balance, so that a squeeze holds instead of pushing the object out
     steps, batch, rounds : Adam steps per batch, hands per batch, batches at most
     device : torch device
+    parallel_rounds : batches optimised side by side on threads (1: one after the other). The
+        hands, and what is left drawn from ``rng``, are the same either way (:class:`_Rounds`);
+        for a caller that would leave cores idle (``cograsp infer``), not for workers in a pool
 
     Raises ConfigError for invalid parameters, MeshError for unusable geometry; a shortfall
     is reported in the result (``outcome="shortfall"``), never raised.
@@ -1842,7 +1927,8 @@ def synthesize_hand_grasps(
     problems = []
     if num < 1:
         problems.append(f"num must be >= 1, got {num}")
-    for name, value in (("steps", steps), ("batch", batch), ("rounds", rounds)):
+    for name, value in (("steps", steps), ("batch", batch), ("rounds", rounds),
+                        ("parallel_rounds", parallel_rounds)):
         if value < 1:
             problems.append(f"{name} must be >= 1, got {value}")
     if not max_penetration_mm >= 0:
@@ -1954,10 +2040,11 @@ def synthesize_hand_grasps(
     opt_s = meas_s = 0.0
     threads = torch.get_num_threads()
     torch.set_num_threads(TORCH_THREADS)
+    batches = _Rounds(problem, rng, batch, steps, use_region, betas_scale, rounds, parallel_rounds)
     try:  # nothing below draws from torch: every draw is from rng
         for _ in range(rounds):
             t1 = time.perf_counter()
-            res = _optimise(problem, rng, batch, steps, use_region, betas_scale)
+            res = batches.take()
             t2 = time.perf_counter()
             m = measure_hands(
                 res["vertices"],
@@ -2014,6 +2101,7 @@ def synthesize_hand_grasps(
             if n_accepted >= num:
                 break
     finally:
+        batches.close()
         torch.set_num_threads(threads)
 
     merged = {k: np.concatenate([d[k] for d in kept]) for k in kept[0]}

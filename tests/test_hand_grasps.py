@@ -426,6 +426,43 @@ def test_cloud_sdf_grid_equals_pointwise_estimate(builtin_records):
     assert np.mean((est < 0) == rec.volume.contains(probe[far])) > 0.97
 
 
+def _cloud_signed_distance_ref(points, normals, query, k):
+    """cloud_signed_distance by brute force: every query against every point."""
+    d = np.linalg.norm(query[:, None] - points[None], axis=2)
+    near = np.argsort(d, axis=1, kind="stable")[:, :k]
+    dist = np.take_along_axis(d, near, axis=1)
+    along = ((query[:, None] - points[near]) * normals[near]).sum(-1)
+    sign = np.where((along / np.maximum(dist, 1e-6)).sum(1) < 0, -1.0, 1.0)
+    nn = np.sort(np.linalg.norm(points[:, None] - points[None], axis=2), axis=1)[:, 1]
+    near_plane = dist[:, 0] < 2.0 * np.median(nn)
+    return sign * np.where(near_plane, np.abs(along[:, 0]), dist[:, 0])
+
+
+def test_cloud_signed_distance_chunks_and_threads_change_nothing(builtin_records, monkeypatch):
+    import cograsp.datagen.hand_grasps as hg
+
+    rec = builtin_records["builtin/mug-0"]
+    pts, fid = trimesh.sample.sample_surface_even(rec.volume, 400, seed=3)
+    nrm = rec.volume.face_normals[fid]
+    query = np.random.default_rng(4).uniform(rec.volume.bounds[0] - 0.02, rec.volume.bounds[1] + 0.02,
+                                             size=(1000, 3))
+    whole = cloud_signed_distance(pts, nrm, query, workers=1)  # one chunk, one thread
+    np.testing.assert_allclose(whole, _cloud_signed_distance_ref(pts, nrm, query, hg.CLOUD_NEIGHBOURS),
+                               rtol=0, atol=1e-12)
+    monkeypatch.setattr(hg, "CLOUD_CHUNK", 97)  # 11 chunks, the last one short
+    for workers in (1, 2, 3, -1):
+        got = cloud_signed_distance(pts, nrm, query, workers=workers)
+        assert got.dtype == np.float64 and got.shape == (1000,)
+        np.testing.assert_array_equal(got, whole)  # bit for bit
+    # the grid: 97-query chunks on two threads against one chunk on one thread
+    monkeypatch.setattr(hg, "CLOUD_QUERY_WORKERS", 2)
+    split = cloud_sdf(pts, nrm, pitch=0.004).grid
+    monkeypatch.setattr(hg, "CLOUD_CHUNK", 1 << 30)
+    monkeypatch.setattr(hg, "CLOUD_QUERY_WORKERS", 1)
+    assert split.size > 97 * 10
+    np.testing.assert_array_equal(split, cloud_sdf(pts, nrm, pitch=0.004).grid)
+
+
 # --- the grasps ------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def runs(model, six):
@@ -515,6 +552,37 @@ def test_seeded_runs_are_equal(model, builtin_records):
     ):
         np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
     assert a.n_accepted == b.n_accepted and a.message == b.message
+
+
+FIELDS = ("pose", "betas", "global_orient", "transl", "vertices", "energy", "penetration_mm",
+          "object_in_hand_mm", "contact_vertices", "region_vertices")
+
+
+@pytest.mark.parametrize("num", [1, 200])  # enough after the first batch / never enough
+def test_batches_side_by_side_give_the_same_hands_and_draws(model, builtin_records, num):
+    rec = builtin_records["builtin/mug-0"]
+    got = {}
+    for parallel in (1, 2):  # 2 of 3 batches at a time: the third is started when the first is taken
+        rng = np.random.default_rng(3)
+        hg = synthesize_hand_grasps(
+            model, rec.volume_vertices, rec.volume_faces, num, rng, render_vertices=rec.vertices,
+            render_faces=rec.faces, region_mask=rec.region_mask, steps=40, batch=8, rounds=3,
+            parallel_rounds=parallel)
+        got[parallel] = (hg, rng.random(4))  # what the caller draws next
+    (one, after_one), (two, after_two) = got[1], got[2]
+    # the first batch delivers the one hand; 200 are never delivered: all three batches run
+    assert one.stats["n_tried"] == (8 if num == 1 else 24) and one.n_accepted >= 1
+    for field in FIELDS:
+        np.testing.assert_array_equal(getattr(two, field), getattr(one, field), err_msg=field)
+    assert two.message == one.message and two.stats["n_tried"] == one.stats["n_tried"]
+    np.testing.assert_array_equal(after_two, after_one)  # the batches drawn ahead were put back
+
+
+def test_batches_side_by_side_refuse_a_bad_count(model, builtin_records):
+    rec = builtin_records["builtin/mug-0"]
+    with pytest.raises(ConfigError, match="parallel_rounds"):
+        synthesize_hand_grasps(model, rec.volume_vertices, rec.volume_faces, 2,
+                               np.random.default_rng(0), parallel_rounds=0)
 
 
 def test_cloud_only_mode(model, builtin_records):
