@@ -64,9 +64,9 @@ INFER_HAND_ROUNDS = 2  # hand synthesis rounds at most (hands.rounds is for data
 INFER_HAND_BATCH = 16  # hands optimised per round at least (4 per hand asked for if more);
 # one round of 32 was 0.94x the total in 0.82x the hand time (benchmarks/infer.py
 # --hand-batches 16x2,32x1, BENCHMARKS.md), not taken: it changes every camera-fed table
-INFER_HAND_PARALLEL = 2  # hand rounds optimised side by side on threads (the hands are the same
-# as one after the other; a second round, when needed, is then nearly free on the second core:
-# benchmarks/infer.py --hand-parallel 1,2, BENCHMARKS.md)
+INFER_HAND_PARALLEL = 2  # hand rounds optimised side by side on threads, at most torch's thread
+# count (the hands are the same as one after the other; a second round, when needed, then runs
+# on the second core: benchmarks/infer.py --hand-parallel 1,2, BENCHMARKS.md)
 INFER_HAND_STEPS = 80  # Adam steps per hand round at most (hands.steps, 150, is for datasets):
 # on the main job's 8 scene frames 80 steps accepted as many hands as 150 (19 vs 18 of 32)
 # in 0.53x the hand time, side by side (benchmarks/infer.py --hand-steps; BENCHMARKS.md)
@@ -627,7 +627,7 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
         # a robot waits for these: a small batch and at most INFER_HAND_ROUNDS rounds; with no
         # hand accepted the candidates are ranked by quality (info ranked_by says so)
         batch=min(h.batch, max(INFER_HAND_BATCH, 4 * n_hands)), rounds=min(h.rounds, INFER_HAND_ROUNDS),
-        parallel_rounds=max(1, min(INFER_HAND_PARALLEL, os.cpu_count() or 1)))
+        parallel_rounds=_hand_parallel())
     timings["hands_s"] = time.perf_counter() - t
 
     # 7. robot candidates from the cloud, against the cloud, the table and the clutter
@@ -693,6 +693,14 @@ def infer(depth: np.ndarray, intrinsics, mask: np.ndarray, *, checkpoint: str | 
                      region_prob, region, hands, faces, robot, gripper, np.asarray(scores, np.float32),
                      np.asarray(pair_scores, np.float32), np.asarray(ranking, np.int64), timings, info,
                      depth=depth, intrinsics=intrinsics)
+
+
+def _hand_parallel() -> int:
+    """Hand rounds side by side: INFER_HAND_PARALLEL, at most the threads torch may use here
+    (1 inside a stage's worker, whose numeric libraries the executors pin to one thread)."""
+    import torch
+
+    return max(1, min(INFER_HAND_PARALLEL, torch.get_num_threads(), os.cpu_count() or 1))
 
 
 def default_hand_model():
