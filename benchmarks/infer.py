@@ -25,9 +25,10 @@ with scoring only the quality gate's (infer's default; the same ranking).
 ranked grasps are identical to the first's, frame by frame. ``--region-models`` compares the
 region predictors: the mesh one (``region_net.pt``, ``region.model`` set to it) against
 infer's default for a learned completion, the camera one (``region_net_camera.pt``).
-``--hand-parallel 1,2`` compares the hand rounds optimised one after the other with two side by
-side on threads (``INFER_HAND_PARALLEL``; the same hands). ``--field-workers 1,2`` compares the threads of the hand synthesis's cloud field
-(``cograsp.datagen.hand_grasps.CLOUD_QUERY_WORKERS``; the field is the same bit for bit).
+``--hand-parallel 1,2`` compares the hand rounds optimised one after the other with two side
+by side on threads (``INFER_HAND_PARALLEL``; the same hands). ``--field-workers 1,2`` compares
+the threads of the hand synthesis's cloud field (``hand_grasps.CLOUD_QUERY_WORKERS``; the same
+field bit for bit).
 """
 
 from __future__ import annotations
