@@ -11,8 +11,11 @@ it runs :func:`cograsp.infer.infer_frame` with the shipped pretrained pruning ne
 ``--checkpoint``) at the issue's setting (m = 200 robot candidates, 4 hands) and prints
 seconds per step (table fit, completion, region, hands, robot grasps, scoring), the total, the
 candidates and ranked grasps found, the predicted hands accepted (0: ranked by quality), and how far the table-aligned frame's up axis is from the
-scene's (degrees). Medians over all frames come last, beside the 5 s target. Timings are wall
-clock on this machine as it is (torch's default threads); run it on a quiet machine.
+scene's (degrees). Medians over all frames come last, beside the 5 s target. Every frame is
+timed in a warm process, as a robot stack calls infer; the first call (the first frame, run
+once before the table: it loads the nets and builds the gripper's fields) is reported on its
+own. Timings are wall clock on this machine as it is (torch's default threads); run it on a
+quiet machine.
 
 ``--hand-steps A,B`` runs every frame once per cap on the hand optimisation's steps
 (``cograsp.infer.INFER_HAND_STEPS``), one after the other per frame, and prints per cap the
@@ -179,7 +182,12 @@ def main() -> None:
     print(f"{'frame':44s} " + " ".join(f"{s.removesuffix('_s'):>8s}" for s in steps)
           + f" {'cand':>5s} {'ranked':>6s} {'hands':>5s} {'up err':>7s}")
     rows = []
-    for scene, view, key, oid in frames_of(scenes, args):
+    frames = frames_of(scenes, args)
+    if frames:  # a robot stack calls infer in a warm process: the loading is timed on its own
+        scene, view, key, _ = frames[0]
+        cold = infer_frame(scene_frame(scene, view, key), checkpoint=ckpt, cfg=cfg, n_hands=args.hands,
+                           seed=key).timings["total_s"]
+    for scene, view, key, oid in frames:
         frame = scene_frame(scene, view, key)
         inf = infer_frame(frame, checkpoint=ckpt, cfg=cfg, n_hands=args.hands, seed=key)
         up_true = frame.camera_from_base[:3, 2]
@@ -195,7 +203,9 @@ def main() -> None:
     med = {s: statistics.median(r[s] for r in rows) for s in steps}
     print(f"{'median of ' + str(len(rows)) + ' frames':44s} " + " ".join(f"{med[s]:8.2f}" for s in steps))
     print(f"total per object: median {med['total_s']:.2f} s, max {max(r['total_s'] for r in rows):.2f} s "
-          f"(target <= {TARGET_S:.0f} s at m = {args.robot_grasps}, {args.hands} hands)")
+          f"(target <= {TARGET_S:.0f} s at m = {args.robot_grasps}, {args.hands} hands); the first "
+          f"call of the process, loading the nets and fields, took {cold:.2f} s (its frame, warm: "
+          f"{rows[0]['total_s']:.2f} s)")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
 
