@@ -20,10 +20,16 @@ to each posed hull by trimesh, one grasp at a time).
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import hashlib
+import os
+import zipfile
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
+import scipy
 import trimesh
 from scipy.spatial import cKDTree
 
@@ -48,8 +54,75 @@ class LinkFields:
 
 @functools.lru_cache(maxsize=4)
 def link_fields(gripper_id: str) -> LinkFields:
-    """The hull fields of a registered gripper (cached per id)."""
+    """The hull fields of a registered gripper (cached per id in the process, and on disk:
+    :func:`link_fields_path`; building them takes 1-2 s, which every ``cograsp infer`` call
+    paid at its start). A missing, unreadable or mismatched file is rebuilt and replaced; a
+    home that cannot be written to leaves the fields in memory only."""
     gripper = load_gripper(gripper_id)
+    path = link_fields_path(gripper)
+    cached = _read_link_fields(path, len(gripper.link_meshes))
+    if cached is not None:
+        return cached
+    fields = build_link_fields(gripper)
+    _write_link_fields(path, fields)
+    return fields
+
+
+def link_fields_path(gripper: Gripper) -> Path:
+    """Where :func:`link_fields` keeps a gripper's fields: ``$COGRASP_HOME/cache/``, named by
+    the gripper id and a hash of everything the fields are computed from (the link meshes,
+    LINK_PITCH_M, LINK_PADDING_M, the source of this module and of the SDF module, and the
+    versions of numpy, scipy and trimesh), so that a change to any of them builds new ones."""
+    from cograsp.datagen import sdf as sdf_module
+    from cograsp.datasets.catalog import catalog_root
+
+    h = hashlib.sha256()
+    for v, f in gripper.link_meshes:
+        h.update(np.ascontiguousarray(v, np.float64).tobytes())
+        h.update(np.ascontiguousarray(f, np.int64).tobytes())
+    h.update(repr((LINK_PITCH_M, LINK_PADDING_M, np.__version__, scipy.__version__,
+                   trimesh.__version__)).encode())
+    for module_file in (__file__, sdf_module.__file__):
+        h.update(Path(module_file).read_bytes())
+    safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in gripper.id)
+    return catalog_root() / "cache" / f"link_fields-{safe}-{h.hexdigest()[:16]}.npz"
+
+
+def _read_link_fields(path: Path, n_links: int) -> LinkFields | None:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            grids = [np.array(z[f"grid_{k}"]) for k in range(n_links)]
+            origins, pitches = np.array(z["origins"]), np.array(z["pitches"])
+            centres, radii = np.array(z["centres"]), np.array(z["radii"])
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
+        return None  # missing or damaged: rebuilt
+    if not (origins.shape == (n_links, 3) and pitches.shape == (n_links,)
+            and centres.shape == (n_links, 3) and radii.shape == (n_links,)
+            and all(g.ndim == 3 and g.dtype == np.float32 for g in grids)):
+        return None
+    fields = tuple(VoxelSDF(grid=g, origin=o, pitch=float(p), surface=None)
+                   for g, o, p in zip(grids, origins, pitches, strict=True))
+    return LinkFields(fields, centres, radii)
+
+
+def _write_link_fields(path: Path, fields: LinkFields) -> None:
+    arrays = {f"grid_{k}": f.grid for k, f in enumerate(fields.fields)}
+    arrays.update(origins=np.stack([f.origin for f in fields.fields]),
+                  pitches=np.array([f.pitch for f in fields.fields]),
+                  centres=fields.centres, radii=fields.radii)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+        os.replace(tmp, path)  # whole or not at all: a killed run leaves no half file behind
+    except OSError:  # a home it cannot write to: the fields stay in memory only
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+
+
+def build_link_fields(gripper: Gripper) -> LinkFields:
+    """The hull fields of ``gripper``, built (the reference the disk cache is tested against)."""
     fields, centres, radii = [], [], []
     for v, f in gripper.link_meshes:
         hull = trimesh.Trimesh(np.asarray(v, np.float64), np.asarray(f, np.int64), process=False).convex_hull

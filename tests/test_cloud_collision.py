@@ -70,3 +70,57 @@ def test_bad_clouds_are_refused(robotiq):
         CloudCollision(robotiq, np.array([[0.0, 0.0, np.nan]]), 0.001)
     with pytest.raises(MeshError, match="shape"):
         CloudCollision(robotiq, np.zeros((0, 3)), 0.001)
+
+
+def test_link_fields_cache_on_disk_equals_the_built_fields(robotiq, tmp_path, monkeypatch):
+    from cograsp.datagen import cloud_collision as cc
+
+    monkeypatch.setenv("COGRASP_HOME", str(tmp_path))
+    built = cc.build_link_fields(robotiq)
+    path = cc.link_fields_path(robotiq)
+    assert path.parent == tmp_path / "cache" and not path.exists()
+
+    def fresh():  # what a new process gets
+        cc.link_fields.cache_clear()
+        return cc.link_fields(robotiq.id)
+
+    def same(a, b):
+        assert len(a.fields) == len(b.fields) == len(robotiq.link_meshes)
+        for fa, fb in zip(a.fields, b.fields, strict=True):
+            np.testing.assert_array_equal(fa.grid, fb.grid)
+            np.testing.assert_array_equal(fa.origin, fb.origin)
+            assert fa.pitch == fb.pitch and fa.grid.dtype == np.float32
+        np.testing.assert_array_equal(a.centres, b.centres)
+        np.testing.assert_array_equal(a.radii, b.radii)
+
+    try:
+        same(fresh(), built)  # built and written
+        assert path.is_file() and not list(path.parent.glob(".*.tmp"))
+        loaded = fresh()  # read back
+        same(loaded, built)
+        assert all(f.surface is None for f in loaded.fields)  # it came from the file
+        # the collision check gives the same answers with the loaded fields
+        pts = np.asarray(_cup().sample(1500, seed=2))
+        rng = np.random.default_rng(3)
+        poses = np.tile(np.eye(4), (40, 1, 1))
+        poses[:, :3, 3] = rng.uniform(-0.08, 0.08, (40, 3))
+        openings = np.full(40, 0.06)
+        check = CloudCollision(robotiq, pts, 0.002)
+        assert check.links is loaded
+        monkeypatch.setattr(check, "links", built)
+        want = check.free(poses, openings)
+        monkeypatch.setattr(check, "links", loaded)
+        np.testing.assert_array_equal(check.free(poses, openings), want)
+        assert 0 < want.sum() < 40
+        # a damaged file is rebuilt and replaced
+        path.write_bytes(b"not an npz")
+        same(fresh(), built)
+        same(cc._read_link_fields(path, len(robotiq.link_meshes)), built)
+        # a home it cannot write to: the fields in memory only
+        path.unlink()
+        monkeypatch.setenv("COGRASP_HOME", str(tmp_path / "ro"))
+        (tmp_path / "ro").mkdir()
+        (tmp_path / "ro" / "cache").write_text("a file where the folder would go")
+        same(fresh(), built)
+    finally:
+        cc.link_fields.cache_clear()
