@@ -12,7 +12,8 @@ outside the wall "inside" and rejects every grasp of the rim (measured on builti
 outside the true surface). A finger that enters a dense enough cloud's object holds cloud
 points, so the test also catches penetration; it cannot see a part the cloud misses.
 
-Each link's hull has a voxel SDF in its own frame (built once per gripper, 1 mm pitch); cloud
+Each link's hull has a voxel SDF in its own frame (2 mm pitch; built once per gripper and kept
+in the catalogue's cache, :func:`link_fields`); cloud
 points near a posed link (a KD-tree ball around its bounding sphere) are moved into the link
 frame and looked up. :func:`cloud_collision_free_ref` is the slow reference (exact distances
 to each posed hull by trimesh, one grasp at a time).
@@ -24,6 +25,7 @@ import contextlib
 import functools
 import hashlib
 import os
+import threading
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -110,7 +112,7 @@ def _write_link_fields(path: Path, fields: LinkFields) -> None:
     arrays.update(origins=np.stack([f.origin for f in fields.fields]),
                   pitches=np.array([f.pitch for f in fields.fields]),
                   centres=fields.centres, radii=fields.radii)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         with open(tmp, "wb") as fh:
