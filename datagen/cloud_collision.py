@@ -121,6 +121,13 @@ def _write_link_fields(path: Path, fields: LinkFields) -> None:
     except OSError:  # a home it cannot write to: the fields stay in memory only
         with contextlib.suppress(OSError):
             tmp.unlink(missing_ok=True)
+        return
+    prefix = path.name[: path.name.rindex("-") + 1]  # link_fields-<gripper>-
+    for old in path.parent.glob(f"{prefix}*.npz"):  # fields of older code or meshes: stale
+        key = old.name[len(prefix) : -len(".npz")]
+        if old != path and len(key) == 16 and all(c in "0123456789abcdef" for c in key):
+            with contextlib.suppress(OSError):
+                old.unlink()
 
 
 def build_link_fields(gripper: Gripper) -> LinkFields:

@@ -79,6 +79,7 @@ def test_link_fields_cache_on_disk_equals_the_built_fields(robotiq, tmp_path, mo
     built = cc.build_link_fields(robotiq)
     path = cc.link_fields_path(robotiq)
     assert path.parent == tmp_path / "cache" and not path.exists()
+    assert path.name.startswith("link_fields-robotiq_2f85-")
 
     def fresh():  # what a new process gets
         cc.link_fields.cache_clear()
@@ -93,9 +94,15 @@ def test_link_fields_cache_on_disk_equals_the_built_fields(robotiq, tmp_path, mo
         np.testing.assert_array_equal(a.centres, b.centres)
         np.testing.assert_array_equal(a.radii, b.radii)
 
+    stale = path.with_name(path.name[: path.name.rindex("-") + 1] + "0" * 16 + ".npz")
+    other = path.with_name(path.name[: path.name.rindex("-") + 1] + "x-" + "0" * 16 + ".npz")
+    path.parent.mkdir(parents=True)
+    stale.write_bytes(b"fields of an older version")
+    other.write_bytes(b"gripper robotiq_2f85-x's fields")
     try:
-        same(fresh(), built)  # built and written
+        same(fresh(), built)  # built and written; the older version's file removed
         assert path.is_file() and not list(path.parent.glob(".*.tmp"))
+        assert not stale.exists() and other.exists()
         loaded = fresh()  # read back
         same(loaded, built)
         assert all(f.surface is None for f in loaded.fields)  # it came from the file
