@@ -485,3 +485,34 @@ def test_reviewed_and_majority_labels_for_the_trainer(run, installed_reader):
         np.testing.assert_array_equal(label[5:], index.label[5:].astype(np.float32))
     with pytest.raises(ConfigError):
         reviewed_labels(run, obj, j, k, "computed")
+
+
+def _open_store(path: str, barrier, results) -> None:
+    barrier.wait()  # every process opens the new file at the same moment
+    try:
+        ReviewStore(Path(path)).close()
+        results.put("")
+    except SchemaError as exc:
+        results.put(str(exc))
+
+
+def test_many_annotators_create_the_database_at_once(tmp_path):
+    """Switching a new file to WAL needs it to itself, and SQLite then answers "database is
+    locked" at once rather than after the busy timeout; before the switch was retried, 8 of 150
+    such opens failed (6 processes at a time)."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("fork")
+    failures = []
+    for trial in range(8):
+        path = tmp_path / f"t{trial}" / REVIEWS_FILE
+        path.parent.mkdir()
+        barrier, results = ctx.Barrier(6), ctx.Queue()
+        procs = [ctx.Process(target=_open_store, args=(str(path), barrier, results)) for _ in range(6)]
+        for p in procs:
+            p.start()
+        failures += [r for r in (results.get(timeout=60) for _ in procs) if r]
+        for p in procs:
+            p.join(10)
+        assert integrity(path.parent) == "ok"
+    assert failures == []

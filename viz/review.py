@@ -38,6 +38,7 @@ import logging
 import os
 import sqlite3
 import sys
+import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -122,6 +123,21 @@ class Verdict:
 # ---------------------------------------------------------------------------------------------
 # The store
 # ---------------------------------------------------------------------------------------------
+def _switch_to_wal(conn: sqlite3.Connection, timeout_s: float) -> str:
+    """``PRAGMA journal_mode = WAL``, retried while another annotator's connection holds the
+    file: the switch needs the file to itself, and SQLite answers "database is locked" at
+    once there instead of waiting out the busy timeout (two annotators opening a new database
+    together met it on a loaded machine). Returns the journal mode the file is in."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return str(conn.execute("PRAGMA journal_mode = WAL").fetchone()[0])
+        except sqlite3.OperationalError as exc:
+            if "locked" not in str(exc) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.02)
+
+
 class ReviewStore:
     """``reviews.sqlite``: one connection, WAL, one committed transaction per verdict.
 
@@ -140,7 +156,7 @@ class ReviewStore:
         self.conn = sqlite3.connect(self.path, timeout=timeout_s, isolation_level=None)
         try:
             self.conn.execute(f"PRAGMA busy_timeout = {int(timeout_s * 1000)}")
-            mode = self.conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+            mode = _switch_to_wal(self.conn, timeout_s)
             if str(mode).lower() != "wal":
                 raise SchemaError(f"{self.path}: cannot switch to WAL journal mode (got {mode})")
             self.conn.execute("PRAGMA synchronous = FULL")
