@@ -709,10 +709,9 @@ def default_hand_model():
     synthesis caches on the model object (the hand's interior radii, 0.15-0.2 s) is then done
     once. Keyed by the file's path, size and modification time, so a replaced file is read
     again. infer only reads the model; callers that modify one (``.to()``) load their own."""
-    from cograsp.datagen.hand_asset import ensure_asset
-    from cograsp.datagen.hand_model import resolve_model_path
+    from cograsp.datagen.hand_model import default_model_path
 
-    path = resolve_model_path() or ensure_asset()
+    path = default_model_path()
     st = Path(path).stat()
     return _hand_model_of(str(Path(path).resolve()), st.st_size, st.st_mtime_ns)
 

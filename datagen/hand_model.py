@@ -401,6 +401,13 @@ def resolve_model_path(mano_model: Path | str | None = None) -> Path | None:
     return path
 
 
+def default_model_path(mano_model: Path | str | None = None, cache_dir: Path | str | None = None) -> Path:
+    """The file :meth:`HandModel.default` loads: :func:`resolve_model_path`, else the open asset
+    (generated into ``cache_dir`` / ``$COGRASP_HOME/hand`` on first use)."""
+    path = resolve_model_path(mano_model)
+    return asset.ensure_asset(cache_dir) if path is None else path
+
+
 class HandModel:
     """A MANO-format hand: tensors of one model file and the batched forward pass.
 
@@ -512,9 +519,7 @@ class HandModel:
     ) -> HandModel:
         """The user's MANO file (``mano_model`` or ``$COGRASP_MANO_MODEL``) if given, else the
         open asset (generated into ``cache_dir`` / ``$COGRASP_HOME/hand`` on first use)."""
-        path = resolve_model_path(mano_model)
-        if path is None:
-            path = asset.ensure_asset(cache_dir)
+        path = default_model_path(mano_model, cache_dir)
         return cls.from_file(path, dtype=dtype, flat_hand_mean=flat_hand_mean)
 
     # -- properties ----------------------------------------------------------------------------
