@@ -31,7 +31,10 @@ infer's default for a learned completion, the camera one (``region_net_camera.pt
 ``--hand-parallel 1,2`` compares the hand rounds optimised one after the other with two side
 by side on threads (``INFER_HAND_PARALLEL``; the same hands). ``--field-workers 1,2`` compares
 the threads of the hand synthesis's cloud field (``hand_grasps.CLOUD_QUERY_WORKERS``; the same
-field bit for bit).
+field bit for bit). ``--link-order fixed,learned`` compares the collision checks testing the
+gripper's links in their own order with the learned order (``gripper.LEARN_LINK_ORDER``,
+:class:`~cograsp.datagen.gripper.LinkOrder`; the same answers). Every comparison prints the
+robot step's median beside the hands'.
 """
 
 from __future__ import annotations
@@ -68,7 +71,8 @@ def frames_of(scenes, args):
 
 def _constant(name: str) -> tuple[object, str]:
     """(module, attribute) of a variant's setting: ``NAME`` is :mod:`cograsp.infer`'s,
-    ``hand_grasps.NAME`` that of :mod:`cograsp.datagen.hand_grasps`."""
+    ``hand_grasps.NAME`` that of :mod:`cograsp.datagen.hand_grasps` (any module of
+    ``cograsp.datagen`` the same way)."""
     module, _, attr = name.rpartition(".")
     return (importlib.import_module(f"cograsp.datagen.{module}") if module else infer_module), attr
 
@@ -84,7 +88,7 @@ def compare(scenes, args, ckpt, cfg, variants: list[tuple[str, dict[str, object]
         raise SystemExit("no object had enough visible pixels")
     names = sorted({k for _, v in variants for k in v})
     saved = {k: getattr(*_constant(k)) for k in names}
-    rows: dict[str, list[tuple[float, float, float, int]]] = {label: [] for label, _ in variants}
+    rows: dict[str, list[tuple[float, float, float, float, int]]] = {label: [] for label, _ in variants}
     outputs: dict[str, list[np.ndarray]] = {label: [] for label, _ in variants}
     try:
         first = scene_frame(*frames[0][:3])
@@ -97,24 +101,26 @@ def compare(scenes, args, ckpt, cfg, variants: list[tuple[str, dict[str, object]
                 inf = infer_frame(frame, checkpoint=ckpt, cfg=configs.get(label, cfg),
                                   n_hands=args.hands, seed=key)
                 t = inf.timings
-                rows[label].append((t["hands_s"], t["score_s"], t["total_s"], int(inf.info["n_hands"])))
+                rows[label].append((t["hands_s"], t["robot_s"], t["score_s"], t["total_s"],
+                                    int(inf.info["n_hands"])))
                 outputs[label].append(inf.poses()[inf.ranking])
                 print(f"{scene.name} v{view} {oid:28s} {label:14s} hands {t['hands_s']:6.2f} s  "
-                      f"score {t['score_s']:6.2f} s  total {t['total_s']:6.2f} s  "
-                      f"hands accepted {rows[label][-1][3]}", flush=True)
+                      f"robot {t['robot_s']:6.2f} s  score {t['score_s']:6.2f} s  "
+                      f"total {t['total_s']:6.2f} s  hands accepted {rows[label][-1][4]}", flush=True)
     finally:
         for k, v in saved.items():
             setattr(*_constant(k), v)
     base = variants[0][0]
     same = {label: all(a.shape == b.shape and np.array_equal(a, b)
                        for a, b in zip(outputs[label], outputs[base], strict=True)) for label in rows}
-    med = {label: [statistics.median(r[i] for r in rows[label]) for i in range(3)] for label in rows}
+    med = {label: [statistics.median(r[i] for r in rows[label]) for i in range(4)] for label in rows}
     for label in rows:
-        h, sc, tot = med[label]
-        print(f"{label:14s}: median hands {h:.2f} s ({h / med[base][0]:.2f}x), score {sc:.2f} s "
-              f"({sc / max(med[base][1], 1e-9):.2f}x), total {tot:.2f} s ({tot / med[base][2]:.2f}x), "
-              f"max total {max(r[2] for r in rows[label]):.2f} s, hands accepted "
-              f"{sum(r[3] for r in rows[label])} of {args.hands * len(frames)}, ranked grasps "
+        h, rb, sc, tot = med[label]
+        print(f"{label:14s}: median hands {h:.2f} s ({h / med[base][0]:.2f}x), robot {rb:.2f} s "
+              f"({rb / max(med[base][1], 1e-9):.2f}x), score {sc:.2f} s "
+              f"({sc / max(med[base][2], 1e-9):.2f}x), total {tot:.2f} s ({tot / med[base][3]:.2f}x), "
+              f"max total {max(r[3] for r in rows[label]):.2f} s, hands accepted "
+              f"{sum(r[4] for r in rows[label])} of {args.hands * len(frames)}, ranked grasps "
               f"{'identical to' if same[label] else 'DIFFERENT from'} {base!r}'s")
 
 
@@ -136,6 +142,8 @@ def main() -> None:
                         help="compare hand rounds optimised side by side, e.g. 1,2 (INFER_HAND_PARALLEL)")
     parser.add_argument("--field-workers", default="",
                         help="compare the cloud field's threads, e.g. 1,2 (hand_grasps.CLOUD_QUERY_WORKERS)")
+    parser.add_argument("--link-order", default="",
+                        help="compare the collision checks' link orders: fixed,learned (gripper.LEARN_LINK_ORDER)")
     parser.add_argument("--region-models", action="store_true",
                         help="compare the mesh region predictor with the camera one (infer's default)")
     args = parser.parse_args()
@@ -166,6 +174,14 @@ def main() -> None:
     if args.field_workers:
         compare(scenes, args, ckpt, cfg, [(f"field x{w}", {"hand_grasps.CLOUD_QUERY_WORKERS": int(w)})
                                           for w in args.field_workers.split(",")])
+        return
+    if args.link_order:
+        orders = {"fixed": False, "learned": True}
+        labels = args.link_order.split(",")
+        if not labels or any(o not in orders for o in labels):
+            parser.error(f"--link-order: a list of fixed, learned; got {args.link_order!r}")
+        compare(scenes, args, ckpt, cfg, [(f"order {o}", {"gripper.LEARN_LINK_ORDER": orders[o]})
+                                          for o in labels])
         return
     if args.region_models:
         from cograsp.training.affordance import shipped_model_path

@@ -15,8 +15,10 @@ points, so the test also catches penetration; it cannot see a part the cloud mis
 Each link's hull has a voxel SDF in its own frame (2 mm pitch; built once per gripper and kept
 in the catalogue's cache, :func:`link_fields`); cloud
 points near a posed link (a KD-tree ball around its bounding sphere) are moved into the link
-frame and looked up. :func:`cloud_collision_free_ref` is the slow reference (exact distances
-to each posed hull by trimesh, one grasp at a time).
+frame and looked up. A link is tested only on the poses no earlier link hit, and the links go
+in :class:`~cograsp.datagen.gripper.LinkOrder`'s order (most poses hit per point looked up
+first; the same answers in any order). :func:`cloud_collision_free_ref` is the slow reference
+(exact distances to each posed hull by trimesh, one grasp at a time).
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ import scipy
 import trimesh
 from scipy.spatial import cKDTree
 
-from cograsp.datagen.gripper import Gripper, load_gripper
+from cograsp.datagen.gripper import Gripper, LinkOrder, load_gripper
 from cograsp.datagen.sdf import VoxelSDF
 from cograsp.errors import MeshError
 
@@ -164,6 +166,8 @@ class CloudCollision:
         self.tree = cKDTree(self.points)
         self.links = link_fields(gripper.id)
         self.n_queries = 0  # point lookups in link fields (a cost counter)
+        # the order the links are tested in (the same answers in any order, less work)
+        self.order = LinkOrder(len(self.links.fields))
 
     def free(self, frame_from_gripper: np.ndarray, openings: np.ndarray) -> np.ndarray:
         """(m,) bool: no cloud point within ``margin`` of any link of each pose (m, 4, 4) at
@@ -174,7 +178,8 @@ class CloudCollision:
         if m == 0:
             return ~hit
         frame_from_link = poses[:, None] @ self.gripper.link_transforms(openings)  # (m, L, 4, 4)
-        for link, field in enumerate(self.links.fields):
+        for link in self.order.links():
+            field = self.links.fields[link]
             alive = np.flatnonzero(~hit)  # a pose one link hits needs no other link's test
             if len(alive) == 0:
                 break
@@ -184,6 +189,7 @@ class CloudCollision:
             pairs = cKDTree(centres).sparse_distance_matrix(
                 self.tree, self.links.radii[link] + self.margin, output_type="ndarray")
             if len(pairs) == 0:
+                self.order.record(link, 0, 0)
                 continue
             owner, idx = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
             # link frame: p_link = R^T (p - t)
@@ -194,7 +200,9 @@ class CloudCollision:
             d = np.full(len(p_link), np.inf)
             d[inside_grid] = field.query(p_link[inside_grid])
             self.n_queries += int(inside_grid.sum())
-            hit[alive[owner[d < self.margin]]] = True
+            newly = np.unique(owner[d < self.margin])
+            hit[alive[newly]] = True
+            self.order.record(link, len(pairs), len(newly))
         return ~hit
 
 

@@ -990,3 +990,35 @@ def save_frame_figure(
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+LEARN_LINK_ORDER = True  # False: LinkOrder keeps the given order (benchmarks/infer.py --link-order)
+
+
+class LinkOrder:
+    """The order in which collision checks test a gripper's links (or groups of link points):
+    a pose collides when any link does, so the answer is the same in any order (an OR), but a
+    pose that one link hits needs no other link's test. Testing first the links that have hit
+    the most poses per unit of work (points looked up) so far does less work: on the mug's
+    camera frame the finger links hit 56-90 % of the poses at 34 cloud points each, the palm
+    52 % at 71 (BENCHMARKS.md, *Inference*). A link not yet tested goes first, in the given
+    order, so the first call tests them in that order and each is measured once."""
+
+    def __init__(self, n_links: int):
+        self.tested = np.zeros(n_links, bool)
+        self.work = np.zeros(n_links)  # per link: points looked up (and poses culled)
+        self.hits = np.zeros(n_links)  # poses a link hit that no link before it had
+
+    def links(self) -> np.ndarray:
+        """(L,) link indices: untested links first, then the most hits per unit of work (ties
+        in the given order)."""
+        if not LEARN_LINK_ORDER:
+            return np.arange(len(self.tested))
+        rate = np.where(self.tested, self.hits / (self.work + 1.0), np.inf)
+        return np.argsort(-rate, kind="stable")
+
+    def record(self, link: int, work: int, hits: int) -> None:
+        """One test of ``link``: ``work`` points looked up, ``hits`` poses newly hit."""
+        self.tested[link] = True
+        self.work[link] += work
+        self.hits[link] += hits

@@ -59,7 +59,7 @@ import trimesh
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from cograsp.datagen.cloud_collision import CloudCollision
-from cograsp.datagen.gripper import Gripper
+from cograsp.datagen.gripper import Gripper, LinkOrder
 from cograsp.datagen.sdf import DEFAULT_PITCH_M, VoxelSDF
 from cograsp.errors import ConfigError, MeshError
 
@@ -881,6 +881,9 @@ class CollisionChecker:
             centers.append(c)
             radii.append(float(np.linalg.norm(v - c, axis=1).max()))
         self.centers, self.radii = np.array(centers), np.array(radii)
+        # the order the point groups are tested in (the same answers in any order, less work)
+        self.object_order = LinkOrder(len(self.groups))
+        self.obstacle_order = LinkOrder(len(self.groups))
         self.n_sdf_points = 0  # statistics for benchmarks: points tested against the SDF,
         self.seconds = 0.0  # time in free() (table + object checks),
         self.sdf_seconds = 0.0  # time in SDF queries alone
@@ -959,7 +962,8 @@ class CollisionChecker:
         """Clear ``ok`` (m,) bool where a checked gripper point has SDF below the margin."""
         # Object: per link, candidates whose link sphere may touch the object.
         slack = CULL_SLACK_PITCHES * self.sdf.pitch
-        for (link, _), pts in zip(self.groups, self.points_t, strict=True):
+        for group in self.object_order.links():
+            (link, _), pts = self.groups[group], self.points_t[group]
             rows = np.flatnonzero(ok)
             if len(rows) == 0:
                 break
@@ -968,8 +972,10 @@ class CollisionChecker:
             tic = time.perf_counter()
             near = self.sdf.query(center) <= self.radii[link] + self.margin + slack
             self.sdf_seconds += time.perf_counter() - tic
+            work = len(rows)
             rows, t = rows[near], t[near]
             if len(rows) == 0:
+                self.object_order.record(group, work, 0)
                 continue
             rot = np.ascontiguousarray(t[:, :3, :3], dtype=np.float32)
             posed = rot @ pts + t[:, :3, 3, None].astype(np.float32)  # (r, 3, k)
@@ -978,13 +984,15 @@ class CollisionChecker:
             hit = self.sdf.any_below_xyz(posed[:, 0], posed[:, 1], posed[:, 2], self.margin)
             self.sdf_seconds += time.perf_counter() - tic
             ok[rows[hit]] = False
+            self.object_order.record(group, work + posed.shape[0] * posed.shape[2], int(hit.sum()))
 
     def _obstacle_free(self, object_from_link: np.ndarray, todo: np.ndarray) -> np.ndarray:
         """(m,) bool: no checked gripper point of the candidates ``todo`` (m,) bool within
         ``obstacle_margin`` of an obstacle point (True where not tested)."""
         tree, margin = self.obstacle_tree, self.obstacle_margin
         ok = np.ones(len(object_from_link), bool)
-        for (link, _), pts in zip(self.groups, self.points_t, strict=True):
+        for group in self.obstacle_order.links():
+            (link, _), pts = self.groups[group], self.points_t[group]
             rows = np.flatnonzero(todo & ok)
             if len(rows) == 0:
                 break
@@ -995,8 +1003,10 @@ class CollisionChecker:
             reach = self.radii[link] + margin + 1e-6
             d, _ = tree.query(center, distance_upper_bound=reach)
             near = d < reach
+            work = len(rows)
             rows, t = rows[near], t[near]
             if len(rows) == 0:
+                self.obstacle_order.record(group, work, 0)
                 continue
             rot = np.ascontiguousarray(t[:, :3, :3], dtype=np.float32)
             posed = rot @ pts + t[:, :3, 3, None].astype(np.float32)  # (r, 3, k)
@@ -1004,6 +1014,7 @@ class CollisionChecker:
             d, _ = tree.query(flat, distance_upper_bound=margin)  # inf beyond the margin
             hit = (d < margin).reshape(len(rows), -1).any(axis=1)
             ok[rows[hit]] = False
+            self.obstacle_order.record(group, work + len(flat), int(hit.sum()))
         return ok
 
 

@@ -46,6 +46,52 @@ def test_the_fast_check_equals_the_exact_reference(robotiq):
     assert 0 < fast.sum() < len(fast)  # both outcomes occur
 
 
+def test_the_link_order_changes_the_work_not_the_answer(robotiq):
+    """LinkOrder: calls after the first test the links that hit most per unit of work first;
+    every order gives the reference's answers. The same for the mesh-mode checker's point
+    groups. Poses from the grasps of a cup, shaken into its wall."""
+    from cograsp.datagen.gripper import LinkOrder
+    from cograsp.datagen.robot_grasps import CollisionChecker
+    from cograsp.datagen.sdf import VoxelSDF
+
+    cup = _cup()
+    rng = np.random.default_rng(4)
+    points = cup.sample(400, seed=5)
+    grasps = sample_robot_grasps(cup.vertices, cup.faces, LIFTED, robotiq, 8, rng, max_candidates=20000)
+    assert len(grasps) == 8, grasps.message
+    poses = np.repeat(grasps.poses, 3, axis=0)
+    poses[:, :3, 3] += rng.normal(0.0, 0.005, (len(poses), 3))
+    openings = np.repeat(grasps.openings, 3)
+    ref = cloud_collision_free_ref(robotiq, points, poses, openings, 0.001)
+    assert 0 < ref.sum() < len(ref)
+    check = CloudCollision(robotiq, points, 0.001)
+    n_links = len(check.links.fields)
+    assert check.order.links().tolist() == list(range(n_links))  # first call: the gripper's order
+    answers = [check.free(poses, openings)]
+    assert check.order.tested.any() and check.order.work.sum() > 0
+    rate = np.where(check.order.tested, check.order.hits / (check.order.work + 1), np.inf)
+    order = check.order.links()
+    assert (np.diff(rate[order]) <= 0).all()  # most hits per unit of work first
+    answers.append(check.free(poses, openings))  # in the learned order
+    for forced in (np.arange(n_links)[::-1], rng.permutation(n_links)):
+        check.order.links = lambda forced=forced: forced
+        answers.append(check.free(poses, openings))
+    for a in answers:
+        assert a.tolist() == ref.tolist()
+
+    sdf = VoxelSDF.from_mesh(cup.vertices, cup.faces)
+    mesh = [CollisionChecker(robotiq, sdf, LIFTED, 0.0, 0.001, 256, obstacles=points[:50] + 0.01)
+            for _ in range(2)]
+    n_groups = len(mesh[0].groups)
+    mesh[1].object_order.links = lambda: np.arange(n_groups)[::-1]
+    mesh[1].obstacle_order.links = lambda: np.arange(n_groups)[::-1]
+    first = mesh[0].free(poses, openings)
+    assert first.tolist() == mesh[1].free(poses, openings).tolist()
+    assert first.tolist() == mesh[0].free(poses, openings).tolist()  # the learned order
+    assert 0 < first.sum() < len(first)
+    assert isinstance(mesh[0].object_order, LinkOrder) and mesh[0].object_order.tested.any()
+
+
 def test_grasps_free_of_a_thin_walled_cup_are_free_of_its_cloud(robotiq):
     """The rim grasps of a 3.5 mm wall sampled at about 6 mm spacing: the cloud SDF's normal
     vote fails there (module docstring); the cloud check keeps what the mesh check keeps."""
