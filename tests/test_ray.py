@@ -104,7 +104,7 @@ def test_outcomes_errors_and_a_dead_worker(ray_node):
     assert "ZeroDivisionError" in outs["zero"].detail
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(420)
 def test_fail_fast_cancels_what_is_left(ray_node):
     def unit(item: str):
         if item == "bad":
@@ -116,11 +116,13 @@ def test_fail_fast_cancels_what_is_left(ray_node):
     outs = list(ex.map(unit, ["bad", "s1", "s2", "s3", "s4"], fail_fast=True))
     ex.close()
     assert [o.item for o in outs] == ["bad"] and not outs[0].ok
-    # the sleeping task was cancelled: both CPUs come back long before it could finish
-    deadline = time.monotonic() + 120
+    # the sleeping task was cancelled: both CPUs come back long before it could finish (600 s).
+    # The raylet reclaims a force-killed worker's CPU in seconds, but twice on a loaded 2-core
+    # machine one CPU was still out after 120 s (and back on rerun), hence 300 s.
+    deadline = time.monotonic() + 300
     while ray.available_resources().get("CPU", 0) < 2 and time.monotonic() < deadline:
         time.sleep(0.2)
-    assert ray.available_resources().get("CPU", 0) == 2
+    assert ray.available_resources().get("CPU", 0) == 2, ray.available_resources()
 
 
 @pytest.mark.timeout(300)
