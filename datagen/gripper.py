@@ -54,6 +54,7 @@ DEFAULT_PC_POINTS = 256  # DESIGN.md: PC^g has 256 points by default
 ORTHO_TOL = 1e-6  # |R^T R - I| allowed in a given base_from_gripper
 MONOTONE_TOL = 1e-9  # opening must change by more than this per table step (metres)
 MESH_CACHE_SIZE = 8
+LEARN_LINK_ORDER = True  # collision checks reorder links by LinkOrder (False: given order; benchmarks/infer.py)
 ROBOTIQ_2F85_STROKE_M = (
     0.085  # Robotiq 2F-85 datasheet stroke  # built grippers kept by load_gripper
 )
@@ -990,9 +991,6 @@ def save_frame_figure(
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
-
-
-LEARN_LINK_ORDER = True  # False: LinkOrder keeps the given order (benchmarks/infer.py --link-order)
 
 
 class LinkOrder:
