@@ -200,9 +200,10 @@ class CloudCollision:
             d = np.full(len(p_link), np.inf)
             d[inside_grid] = field.query(p_link[inside_grid])
             self.n_queries += int(inside_grid.sum())
-            newly = np.unique(owner[d < self.margin])
+            newly = np.zeros(len(alive), bool)  # the alive poses this link hits
+            newly[owner[d < self.margin]] = True
             hit[alive[newly]] = True
-            self.order.record(link, len(pairs), len(newly))
+            self.order.record(link, len(pairs), int(newly.sum()))
         return ~hit
 
 
