@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import os
+import time
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
@@ -40,6 +41,12 @@ MAX_RETRIES = 2
 # (catalogue folder, MANO model path) so remote workers find what the driver found.
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 FORWARDED_PREFIX = "COGRASP_"
+# Cancelling (fail-fast, or a consumer that stops early) waits until every cancelled task has
+# ended, asking again every CANCEL_RETRY_S: Ray can lose a cancel that arrives while the task
+# is being handed to a worker that has not started it (seen on a loaded 2-core node: the task
+# then ran to its end and held its CPU). Past CANCEL_WAIT_S it warns and leaves them.
+CANCEL_RETRY_S = 1.0
+CANCEL_WAIT_S = 60.0
 
 
 def task_env() -> dict[str, str]:
@@ -115,9 +122,8 @@ class RayExecutor:
                 submit()
         finally:
             # fail-fast, or the consumer stopped early: cancel what has not finished
-            for ref in pending:
-                ray.cancel(ref, force=True)
             queue.clear()
+            cancel(ray, list(pending))
 
     def close(self) -> None:
         """Shut down the local node this executor started; leave any other Ray alone."""
@@ -125,6 +131,25 @@ class RayExecutor:
             self._ray.shutdown()
         self._ray = None
         self._started_here = False
+
+
+def cancel(ray: Any, refs: list[Any], wait_s: float | None = None) -> list[Any]:
+    """Force-cancel the tasks behind ``refs`` and wait until each has ended (a cancelled
+    task's ref becomes ready with ``TaskCancelledError``), cancelling again every
+    ``CANCEL_RETRY_S`` the ones still running. Returns the refs still not ended after
+    ``wait_s`` (default ``CANCEL_WAIT_S``; logged as a warning; empty when the cancel took).
+    ``wait_s = 0`` asks once and waits one ``CANCEL_RETRY_S``."""
+    left = list(refs)
+    wait_s = CANCEL_WAIT_S if wait_s is None else wait_s
+    deadline = time.monotonic() + wait_s
+    while left:
+        for ref in left:
+            ray.cancel(ref, force=True)
+        _, left = ray.wait(left, num_returns=len(left), timeout=CANCEL_RETRY_S, fetch_local=False)
+        if left and time.monotonic() >= deadline:
+            log.warning("%d cancelled Ray task(s) still running after %.0f s", len(left), wait_s)
+            break
+    return left
 
 
 def _first_line(exc: BaseException) -> str:

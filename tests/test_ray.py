@@ -104,7 +104,7 @@ def test_outcomes_errors_and_a_dead_worker(ray_node):
     assert "ZeroDivisionError" in outs["zero"].detail
 
 
-@pytest.mark.timeout(420)
+@pytest.mark.timeout(300)
 def test_fail_fast_cancels_what_is_left(ray_node):
     def unit(item: str):
         if item == "bad":
@@ -116,13 +116,45 @@ def test_fail_fast_cancels_what_is_left(ray_node):
     outs = list(ex.map(unit, ["bad", "s1", "s2", "s3", "s4"], fail_fast=True))
     ex.close()
     assert [o.item for o in outs] == ["bad"] and not outs[0].ok
-    # the sleeping task was cancelled: both CPUs come back long before it could finish (600 s).
-    # The raylet reclaims a force-killed worker's CPU in seconds, but twice on a loaded 2-core
-    # machine one CPU was still out after 120 s (and back on rerun), hence 300 s.
-    deadline = time.monotonic() + 300
+    # map() returned after the cancelled task ended, so both CPUs come back in seconds, long
+    # before the task could finish (600 s). Before map() waited for its cancels, a cancel that
+    # Ray lost (a loaded node) left the task sleeping with its CPU: CI failed after 300 s.
+    deadline = time.monotonic() + 60
     while ray.available_resources().get("CPU", 0) < 2 and time.monotonic() < deadline:
         time.sleep(0.2)
     assert ray.available_resources().get("CPU", 0) == 2, ray.available_resources()
+
+
+class _LossyRay:
+    """A stand-in for the ``ray`` module whose tasks ignore the first ``lose`` cancels each, as
+    Ray does with a cancel that reaches a worker before the task has started."""
+
+    def __init__(self, lose: int):
+        self.lose, self.cancels = lose, {}
+
+    def cancel(self, ref, force):
+        assert force
+        self.cancels[ref] = self.cancels.get(ref, 0) + 1
+
+    def wait(self, refs, num_returns, timeout, fetch_local):
+        assert num_returns == len(refs) and not fetch_local
+        ended = [r for r in refs if self.cancels.get(r, 0) > self.lose]
+        return ended, [r for r in refs if r not in ended]
+
+
+def test_cancel_asks_again_until_the_tasks_end(monkeypatch, caplog):
+    from cograsp import ray_executor
+
+    monkeypatch.setattr(ray_executor, "CANCEL_RETRY_S", 0.0)
+    fake = _LossyRay(lose=2)
+    assert ray_executor.cancel(fake, ["t1", "t2"]) == []
+    assert fake.cancels == {"t1": 3, "t2": 3}  # two lost, the third took
+    assert ray_executor.cancel(fake, []) == [] and fake.cancels == {"t1": 3, "t2": 3}
+    # a task no cancel ends is given up on after wait_s, with a warning, not waited on forever
+    stuck = _LossyRay(lose=10**9)
+    with caplog.at_level("WARNING", logger="cograsp.ray_executor"):
+        assert ray_executor.cancel(stuck, ["t3"], wait_s=0.0) == ["t3"]
+    assert "1 cancelled Ray task(s) still running" in caplog.text
 
 
 @pytest.mark.timeout(300)
