@@ -758,24 +758,45 @@ class RayParity:
     (measure zero; the vote absorbs a single such axis)."""
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, cell: float | None = None) -> None:
-        self.tri = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)]  # (F, 3, 3)
-        lo = self.tri.reshape(-1, 3).min(axis=0)
-        hi = self.tri.reshape(-1, 3).max(axis=0)
-        ext = self.tri.max(axis=1) - self.tri.min(axis=1)
+        self._setup(np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)], cell, None)
+
+    @classmethod
+    def of_triangles(cls, tri: np.ndarray, cell: float, lo: np.ndarray) -> RayParity:
+        """Over triangles ``tri`` (F, 3, 3) with the bucket grid of another RayParity (its
+        ``cell`` and origin ``lo``): a point tested here meets exactly the triangles of ``tri``
+        that it meets there, so its crossings along an axis are the same as with all of the
+        other's triangles whenever the ones left out share no bucket with it."""
+        self = cls.__new__(cls)
+        self._setup(np.asarray(tri, np.float64), cell, np.asarray(lo, np.float64))
+        return self
+
+    def _setup(self, tri: np.ndarray, cell: float | None, lo: np.ndarray | None) -> None:
+        self.tri = tri  # (F, 3, 3)
+        self.tri_lo, self.tri_hi = tri.min(axis=1), tri.max(axis=1)  # (F, 3) bounding boxes
+        if lo is None:
+            lo = tri.reshape(-1, 3).min(axis=0)
         if cell is None:  # bucket size: a typical triangle, at most 256 buckets across
+            hi = tri.reshape(-1, 3).max(axis=0)
+            ext = self.tri_hi - self.tri_lo
             cell = max(np.median(ext.max(axis=1)), float(np.max(hi - lo)) / 256, 1e-5)
         self.cell = float(cell)
         self.lo = lo
-        self.buckets = [self._bucket(axis) for axis in range(3)]
+        self._buckets: dict[int, tuple] = {}  # per axis, built on first use
 
     def _bucket(self, axis: int):
+        if axis not in self._buckets:
+            self._buckets[axis] = self._make_bucket(axis)
+        return self._buckets[axis]
+
+    def _make_bucket(self, axis: int):
         u, v = [a for a in range(3) if a != axis]
-        t = self.tri[:, :, [u, v]]
-        c0 = np.floor((t.min(axis=1) - self.lo[[u, v]]) / self.cell).astype(np.int64)
-        c1 = np.floor((t.max(axis=1) - self.lo[[u, v]]) / self.cell).astype(np.int64)
+        if len(self.tri) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), 1
+        c0 = np.floor((self.tri_lo[:, [u, v]] - self.lo[[u, v]]) / self.cell).astype(np.int64)
+        c1 = np.floor((self.tri_hi[:, [u, v]] - self.lo[[u, v]]) / self.cell).astype(np.int64)
         ncol = int(c1[:, 1].max()) + 2
         counts = (c1[:, 0] - c0[:, 0] + 1) * (c1[:, 1] - c0[:, 1] + 1)
-        owner = np.repeat(np.arange(len(t)), counts)
+        owner = np.repeat(np.arange(len(self.tri)), counts)
         start = np.repeat(np.cumsum(counts) - counts, counts)
         k = np.arange(len(owner)) - start
         w = c1[owner, 1] - c0[owner, 1] + 1
@@ -794,7 +815,7 @@ class RayParity:
 
     def _parity(self, points: np.ndarray, axis: int) -> np.ndarray:
         u, v = [a for a in range(3) if a != axis]
-        keys, owner, ncol = self.buckets[axis]
+        keys, owner, ncol = self._bucket(axis)
         cu = np.floor((points[:, u] - self.lo[u]) / self.cell).astype(np.int64)
         cv = np.floor((points[:, v] - self.lo[v]) / self.cell).astype(np.int64)
         key = cu * ncol + cv
@@ -924,6 +945,32 @@ def _mesh_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
     return out
 
 
+def _parity_near(parity: RayParity, faces_per_hand: int, points: np.ndarray,
+                 hand: np.ndarray, axis: int) -> np.ndarray:
+    """``parity._parity(points, axis)`` for points of many hands (``parity`` over their
+    triangles, ``faces_per_hand`` consecutive ones per hand, each hand moved apart so that no
+    axis ray meets another), asking only the triangles that can share a bucket with a point:
+    those of the point's own hand whose bounding box comes within two buckets of that hand's
+    points' box across the ray, and does not end two buckets before the box begins along it.
+    The crossings, so the answers, are exactly the full mesh's (same grid, same pairs met)."""
+    n_hands = len(parity.tri) // faces_per_hand
+    lo = np.full((n_hands, 3), np.inf)
+    hi = np.full((n_hands, 3), -np.inf)
+    np.minimum.at(lo, hand, points)
+    np.maximum.at(hi, hand, points)
+    pad = 2 * parity.cell
+    lo, hi = np.repeat(lo - pad, faces_per_hand, axis=0), np.repeat(hi + pad, faces_per_hand, axis=0)
+    u, v = [a for a in range(3) if a != axis]
+    t_lo, t_hi = parity.tri_lo, parity.tri_hi
+    keep = (
+        (t_hi[:, u] >= lo[:, u]) & (t_lo[:, u] <= hi[:, u])
+        & (t_hi[:, v] >= lo[:, v]) & (t_lo[:, v] <= hi[:, v])
+        & (t_hi[:, axis] >= lo[:, axis])
+    )
+    near = RayParity.of_triangles(parity.tri[keep], parity.cell, parity.lo)
+    return near._parity(points, axis)
+
+
 def object_in_hand(
     hand_vertices: np.ndarray,
     hand_faces: np.ndarray,
@@ -942,8 +989,10 @@ def object_in_hand(
     inside. Samples farther from their nearest hand vertex ``i`` than ``radii[i]`` are
     outside; the rest are tested by ray parity against the hand (all hands in one
     :class:`RayParity`, each hand moved by its own offset along the diagonal so that no axis
-    ray meets another hand; the other two axes are asked only where the x-ray says inside,
-    which differs from the full vote only for rays that graze an edge),
+    ray meets another hand; each ray asks only the triangles of its own hand near that
+    hand's points, :func:`_parity_near`, the same crossings; the other two axes are asked
+    only where the x-ray says inside, which differs from the full vote only for rays that
+    graze an edge),
     and depths are exact distances (:func:`_mesh_distance`) of the inside samples that can
     be deepest (nearest-vertex distance within the longest edge of the largest). A hand
     whose lower bound (largest nearest-vertex distance minus the longest edge) exceeds
@@ -981,8 +1030,10 @@ def object_in_hand(
     cell = PARITY_CELL_FRACTION * float(np.median(np.ptp(tri, axis=1).max(axis=1)))
     parity = RayParity(all_v, all_f, cell=cell)
     moved = pts + offset[owner]
-    inside = parity._parity(moved, 0).astype(bool)
-    inside[inside] = parity.contains(moved[inside])
+    inside = _parity_near(parity, len(faces), moved, owner, 0).astype(bool)
+    sel = np.flatnonzero(inside)  # the x-ray says inside: ask the y and z rays (2 of 3 votes)
+    votes = 1 + sum(_parity_near(parity, len(faces), moved[sel], owner[sel], a) for a in (1, 2))
+    inside[sel] = votes >= 2
     inside_count = np.bincount(owner[inside], minlength=n).astype(np.int64)
     for h in np.flatnonzero(inside_count):
         sel = inside & (owner == h)

@@ -18,9 +18,11 @@ from cograsp.datagen.hand_grasps import (
     BETA_CLIP,
     CONTACT_DISTANCE_M,
     FC_LENGTH_M,
+    PARITY_CELL_FRACTION,
     FastHand,
     HandGrasps,
     RayParity,
+    _parity_near,
     _Surface,
     accepted_mask,
     cloud_sdf,
@@ -265,6 +267,48 @@ def test_object_in_hand_equals_reference(model, builtin_records):
     # within 1 um: trimesh's closest point can miss the nearest triangle by a hair; ours
     # tests every triangle that the bound cannot exclude
     np.testing.assert_allclose(fast[0], ref[0], atol=1e-6)
+
+
+def test_parity_near_meets_the_same_triangles_as_the_whole_batch(model):
+    """object_in_hand's ray parity asks, per point, only the triangles of its own hand near
+    that hand's points (``_parity_near``): the crossings along every axis equal the full
+    batch's, bit for bit, for points inside, outside, on the far side and beyond a hand, a
+    hand with no points, and no points at all."""
+    rng = np.random.default_rng(11)
+    faces = model.closed_faces.numpy()
+    hands = _posed_hands(model, 4, rng)
+    n, nv = hands.shape[:2]
+    spread = float(np.ptp(hands.reshape(-1, 3), axis=0).max()) + 1.0
+    offset = np.arange(n)[:, None] * spread * np.ones(3)
+    all_v = (hands + offset[:, None]).reshape(-1, 3)
+    all_f = (faces[None] + nv * np.arange(n)[:, None, None]).reshape(-1, 3)
+    tri = hands[0][faces]
+    parity = RayParity(all_v, all_f, cell=PARITY_CELL_FRACTION * float(
+        np.median(np.ptp(tri, axis=1).max(axis=1))))
+    pts, owner = [], []
+    for h in range(3):  # hand 3 gets no points
+        lo, hi = hands[h].min(axis=0), hands[h].max(axis=0)
+        for k, (a, b) in enumerate([(lo, hi), (lo - 0.03, hi + 0.03), (hi, hi + 0.01)]):
+            m = 400 if k < 2 else 50
+            pts.append(a + rng.random((m, 3)) * (b - a) + offset[h])
+            owner.append(np.full(m, h))
+        # a small cluster: most of the hand's triangles are left out
+        pts.append(hands[h][rng.integers(nv)] + offset[h] + rng.normal(0, 0.004, (30, 3)))
+        owner.append(np.full(30, h))
+    pts, owner = np.concatenate(pts), np.concatenate(owner)
+    inside = parity.contains(pts)
+    assert 0.05 < inside.mean() < 0.6, inside.mean()  # both outcomes, many of each
+    for axis in range(3):
+        full = parity._parity(pts, axis)
+        np.testing.assert_array_equal(_parity_near(parity, len(faces), pts, owner, axis), full)
+        one = owner == 1  # a subset of points (the y and z votes' case)
+        np.testing.assert_array_equal(
+            _parity_near(parity, len(faces), pts[one], owner[one], axis), full[one])
+        assert len(_parity_near(parity, len(faces), pts[:0], owner[:0], axis)) == 0
+        for i in np.flatnonzero(inside)[::40]:  # one point alone: its box is the point itself
+            np.testing.assert_array_equal(
+                _parity_near(parity, len(faces), pts[i : i + 1], owner[i : i + 1], axis),
+                full[i : i + 1])
 
 
 def _rod_through_the_palm(model):
