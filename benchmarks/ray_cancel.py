@@ -32,6 +32,7 @@ from cograsp import ray_executor
 from cograsp.executors import make_executor
 
 ITEMS = ["bad", "s1", "s2", "s3", "s4"]
+DEFAULT_WAIT_S = ray_executor.CANCEL_WAIT_S  # the "again" mode's
 
 
 def make_unit(sleep_s: float):
@@ -90,9 +91,6 @@ def run_mode(mode: str, iterations: int, sleep_s: float) -> dict:
         ray.shutdown()
     return {"mode": mode, "freed": freed, "stuck": stuck, "re-asked": repeated,
             "map median s": statistics.median(map_s), "map max s": max(map_s)}
-
-
-DEFAULT_WAIT_S = ray_executor.CANCEL_WAIT_S
 
 
 def main() -> None:
