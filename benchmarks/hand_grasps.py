@@ -62,7 +62,16 @@ side by side in one run (the ``mode`` column; prior off has no region term and r
 
     python benchmarks/hand_grasps.py --no-off --force-closure 0,100 --ycb all --num 10
 
-Torch runs on one thread inside the synthesiser (``TORCH_THREADS``); medians come last.
+``--threads 1,2`` does the same for the synthesiser's ``threads`` (each batch optimised and
+measured in that many parts side by side; the ``thr`` column). Whether the hands are the same
+bit for bit as the first count's is printed per object (the optimisation's parts can round
+differently, see ``synthesize_hand_grasps``); where they are, the hold test is not run again
+(its columns print as ``-``). The ≥ 20 accepted hands/s comparison on 2 cores, quiet machine:
+
+    python benchmarks/hand_grasps.py --no-off --steps 60 --threads 1,2
+
+Torch runs on one thread per part inside the synthesiser (``TORCH_THREADS``); medians come
+last.
 """
 
 from __future__ import annotations
@@ -293,7 +302,12 @@ def main() -> None:
                         help="weight(s) of the force-closure term, comma-separated (hands.force_closure; "
                              "0: off); with two, each object runs under both, side by side (the sweep "
                              "takes the first)")
+    parser.add_argument("--threads", default="1",
+                        help="the synthesiser's threads, comma-separated (each batch in that many parts "
+                             "side by side; the same hands); with two, each object runs under both")
     args = parser.parse_args()
+    thread_counts = [int(t) for t in number_list(parser, "--threads", args.threads,
+                                                 lambda t: t >= 1 and t == int(t), "whole numbers >= 1")]
     fcs = number_list(parser, "--force-closure", args.force_closure, lambda w: w >= 0, ">= 0")
     modes = tuple(m for m in args.off_region.split(",") if m)
     if not modes or set(modes) - set(OFF_REGION_MODES):
@@ -324,7 +338,8 @@ def main() -> None:
                     print(f"{rec.object_id:28s} {'on' if prior else 'off':5s} {metrics_row(m)}")
         return
     header = (
-        f"{'object':28s} {'prior':5s} {'mode':6s} {'fc':>5s} {'outcome':9s} {'kept':>4s} {'field':>6s} "
+        f"{'object':28s} {'prior':5s} {'mode':6s} {'fc':>5s} {'thr':>3s} {'outcome':9s} {'kept':>4s} "
+        f"{'field':>6s} "
         f"{'opt':>6s} {'meas':>5s} {'acc/s':>6s} {'reject':>6s} {'sdf q':>6s} "
         f"{'sdf f+b':>7s} {'region':>6s} {'contact':>7s} {'area':>5s} "
         f"{'h-in-o':>6s} {'o-in-h':>6s} {'q std':>5s} {'palm std':>8s} {'len std':>7s} "
@@ -335,7 +350,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for rec in objects(Path(tmp), ycb_ids, not args.no_builtin, decompose=True):
             runs = [(True, m, w) for m in modes for w in fcs] + ([] if args.no_off else [(False, "near", 0.0)])
-            for prior, mode, fc in runs:
+            first: dict[tuple, tuple] = {}  # per run: the first thread count's hands and hold columns
+            for (prior, mode, fc), threads in ((r, t) for r in runs for t in thread_counts):
                 hg = synthesize_hand_grasps(
                     model,
                     rec.volume_vertices,
@@ -352,6 +368,7 @@ def main() -> None:
                     object_in_hand_check=args.object_in_hand_check,
                     off_region=mode,
                     force_closure=fc,
+                    threads=threads,
                 )
                 s = hg.stats
                 work = s["optimise_s"] + s["measure_s"]
@@ -361,8 +378,21 @@ def main() -> None:
                 region = float(np.mean(hg.region_vertices >= 3)) if hg.n_accepted else 0.0
                 contact = contact_share(rec, hg.vertices) if hg.n_accepted else float("nan")
                 m = kept_metrics(model, rec, hg.vertices, hg.pose, hg.betas, hg.penetration_mm)
-                h = hold_columns(rec, hg.vertices, bones, frictions)
-                rows.append(((prior, mode, fc), rate, reject, region, contact, m["o_in_h"], h["hold"],
+                repeat = False
+                if (prior, mode, fc) in first:  # another thread count: the same hands?
+                    seen, h = first[(prior, mode, fc)]
+                    same = seen.vertices.shape == hg.vertices.shape
+                    diff = float(np.abs(seen.vertices - hg.vertices).max()) if same and len(hg.vertices) else 0.0
+                    repeat = same and diff == 0.0 and np.array_equal(seen.pose, hg.pose)
+                    print(f"{rec.object_id}: threads {threads} against {thread_counts[0]}: "
+                          + ("the same hands, bit for bit" if repeat else
+                             f"other hands ({len(hg.vertices)} against {len(seen.vertices)}"
+                             + (f", vertices up to {1e6 * diff:.3g} um apart)" if same else ")")),
+                          flush=True)
+                if not repeat:
+                    h = hold_columns(rec, hg.vertices, bones, frictions)
+                    first.setdefault((prior, mode, fc), (hg, h))
+                rows.append(((prior, mode, fc, threads), rate, reject, region, contact, m["o_in_h"], h["hold"],
                              h["eject"], h["held"], h["n"], *(h[k] for k in extra)))
                 if args.save:
                     args.save.mkdir(parents=True, exist_ok=True)
@@ -370,26 +400,28 @@ def main() -> None:
                     np.savez(args.save / f"{rec.object_id.replace('/', '_')}_{int(prior)}{suffix}.npz",
                              vertices=hg.vertices, pose=hg.pose, betas=hg.betas,
                              pen=hg.penetration_mm)
+                hold_text = ("    -     -      -" + "".join(f" {'-':>9s}" for _ in extra) if repeat else
+                             f"{h['hold']:5.2f} {h['eject']:5.2f} {h['hold_s']:6.2f}"
+                             + "".join(f" {h[k]:>4d}/{h['n']:<4d}" for k in extra))
                 print(
                     f"{rec.object_id:28s} {'on' if prior else 'off':5s} {mode if prior else '-':6s} "
-                    f"{fc:5g} {hg.outcome:9s} "
+                    f"{fc:5g} {threads:3d} {hg.outcome:9s} "
                     f"{hg.n_accepted:4d} {s['field_s']:6.2f} {s['optimise_s']:6.2f} "
                     f"{s['measure_s']:5.2f} {rate:6.1f} {reject:6.2f} {s['sdf_query_s']:6.2f} "
                     f"{alone:7.2f} {region:6.2f} {contact:7.2f} {region_area(rec):5.2f} "
-                    f"{metrics_row(m)} {h['hold']:5.2f} {h['eject']:5.2f} {h['hold_s']:6.2f}"
-                    + "".join(f" {h[k]:>4d}/{h['n']:<4d}" for k in extra),
+                    f"{metrics_row(m)} {hold_text}",
                     flush=True,
                 )
     for key in dict.fromkeys(r[0] for r in rows):
         sel = [r for r in rows if r[0] == key]
-        prior, mode, fc = key
+        prior, mode, fc, threads = key
         if sel:
             med = np.nanmedian(np.array([r[1:] for r in sel]), axis=0)
             shares = [r[4] for r in sel if np.isfinite(r[4])]
             low = f"{min(shares):.2f}" if shares else "n/a"
             print(
                 f"{'median':28s} {'on' if prior else 'off':5s} {mode if prior else '-':6s} "
-                f"{fc:5g} acc/s {med[0]:.1f}  "
+                f"{fc:5g} {threads:3d} acc/s {med[0]:.1f}  "
                 f"reject {med[1]:.2f}  region {med[2]:.2f} (pooled mean "
                 f"{np.mean([r[3] for r in sel]):.2f})  contact {med[3]:.2f} (lowest {low})  o-in-h max "
                 f"{np.nanmax([r[5] for r in sel]):.1f} mm  hold {med[5]:.2f} (pooled "

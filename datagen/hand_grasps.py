@@ -430,15 +430,32 @@ class FastHand:
         """Posed subset vertices (B, S, 3), accumulated joint rotations (B, 16, 3, 3) and
         posed joints (B, 16, 3), hand frame, for ``pose`` (B, 45) and ``shaped`` =
         :meth:`shaped` (computed once per batch: betas are fixed while optimising)."""
+        b = pose.shape[0]
+        rot, rots, trans = self._joints(pose, shaped[1])
+        v, j = shaped
+        if self.posedirs is not None:
+            eye = torch.eye(3, dtype=rot.dtype, device=rot.device)
+            v = v + ((rot - eye).reshape(b, 135) @ self.posedirs).reshape(b, -1, 3)
+        # skinning transforms [R | t - R J_rest], blended by the weights
+        skin_t = trans - torch.einsum("nkij,nkj->nki", rots, j)
+        a = torch.cat([rots.reshape(b, 16, 9), skin_t], dim=2)  # (B, 16, 12)
+        blend = torch.matmul(self.weights, a)  # (B, S, 12)
+        r = blend[..., :9].reshape(b, -1, 3, 3)
+        return (r @ v[..., None])[..., 0] + blend[..., 9:], rots, trans
+
+    def posed_joints(self, pose: torch.Tensor, shaped: tuple[torch.Tensor, torch.Tensor]):
+        """:meth:`pose`'s joint rotations and posed joints alone (the same numbers), without
+        skinning the vertices."""
+        return self._joints(pose, shaped[1])[1:]
+
+    def _joints(self, pose: torch.Tensor, j: torch.Tensor):
+        """Local joint rotations (B, 15, 3, 3), accumulated rotations (B, 16, 3, 3) and posed
+        joints (B, 16, 3) for ``pose`` (B, 45) and rest joints ``j`` (B, 16, 3)."""
         from cograsp.datagen.hand_model import axis_angle_to_matrix
 
         b = pose.shape[0]
         full = pose if self.flat_hand_mean else pose + self.hands_mean
         rot = axis_angle_to_matrix(full.reshape(b, 15, 3))  # (B, 15, 3, 3) joints 1..15
-        v, j = shaped
-        if self.posedirs is not None:
-            eye = torch.eye(3, dtype=rot.dtype, device=rot.device)
-            v = v + ((rot - eye).reshape(b, 135) @ self.posedirs).reshape(b, -1, 3)
         # accumulated joint rotations and posed joint positions, root = [I | J_0]
         rots = torch.empty(b, 16, 3, 3, dtype=rot.dtype, device=rot.device)
         trans = torch.empty(b, 16, 3, dtype=rot.dtype, device=rot.device)
@@ -450,12 +467,7 @@ class FastHand:
             rel = j[:, level] - j[:, par]  # (B, 5, 3)
             rots[:, level] = pr @ rot[:, level - 1]
             trans[:, level] = torch.einsum("nkij,nkj->nki", pr, rel) + pt
-        # skinning transforms [R | t - R J_rest], blended by the weights
-        skin_t = trans - torch.einsum("nkij,nkj->nki", rots, j)
-        a = torch.cat([rots.reshape(b, 16, 9), skin_t], dim=2)  # (B, 16, 12)
-        blend = torch.matmul(self.weights, a)  # (B, S, 12)
-        r = blend[..., :9].reshape(b, -1, 3, 3)
-        return (r @ v[..., None])[..., 0] + blend[..., 9:], rots, trans
+        return rot, rots, trans
 
 
 def hand_capsules(model) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -916,6 +928,29 @@ def object_samples(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Gener
     return _seed_points(vertices, faces, None, rng, count)[0]
 
 
+class Threads:
+    """``n`` threads to map a function over (``n`` == 1: on the caller's thread, no pool).
+    For numpy and scipy work that releases the GIL; results come back in order."""
+
+    def __init__(self, n: int = 1) -> None:
+        self.n = max(1, int(n))
+        self.pool = ThreadPoolExecutor(self.n) if self.n > 1 else None
+
+    def map(self, fn, items) -> list:
+        return list(self.pool.map(fn, items)) if self.pool is not None else [fn(i) for i in items]
+
+    def per_point(self, fn, points: np.ndarray) -> np.ndarray:
+        """``fn(points)`` for a function whose answer for a point does not depend on the
+        others (a distance, a parity): the points in ``n`` parts side by side, concatenated."""
+        if self.pool is None or len(points) < 2 * self.n:
+            return fn(points)
+        return np.concatenate(self.map(fn, np.array_split(points, self.n)))
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True)
+
+
 def _longest_edges(tri: np.ndarray) -> np.ndarray:
     """(F,) the longest edge of each triangle of ``tri`` (F, 3, 3), metres."""
     return np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
@@ -978,6 +1013,7 @@ def object_in_hand(
     samples_tree: cKDTree,
     radii: np.ndarray,
     exact_below: float = np.inf,
+    threads: Threads | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """How deep the object reaches into each hand: exact for the given object samples.
 
@@ -997,32 +1033,37 @@ def object_in_hand(
     be deepest (nearest-vertex distance within the longest edge of the largest). A hand
     whose lower bound (largest nearest-vertex distance minus the longest edge) exceeds
     ``exact_below`` metres gets that lower bound instead (it is deeper than that for sure).
+    ``threads`` (:class:`Threads`): the hands' samples, rays and depths in parts side by side,
+    the same arithmetic per hand and per ray, so the same answers as on one thread.
     Its slow reference is :func:`object_in_hand_ref`, tested equal.
     """
+    threads = threads or Threads(1)
     n, nv, _ = hand_vertices.shape
+    if n == 0:
+        return np.zeros(0), np.zeros(0, np.int64)
     hand_vertices = np.asarray(hand_vertices, np.float64)
     faces = np.asarray(hand_faces, np.int64)
     radius = float(radii.max())
     spread = float(np.ptp(hand_vertices.reshape(-1, 3), axis=0).max()) + 4 * radius + 1.0
-    pts, owner, vdist = [], [], []
-    for h in range(n):
+
+    def candidates(h: int):  # hand h's samples near enough to be inside, their vertex distance
         v = hand_vertices[h]
         centre = 0.5 * (v.min(axis=0) + v.max(axis=0))
         reach = float(np.linalg.norm(v - centre, axis=1).max()) + radius
         near = np.asarray(samples_tree.query_ball_point(centre, reach), np.int64)
         if len(near) == 0:
-            continue
+            return samples[:0], np.zeros(0, np.int64), np.zeros(0)
         d, nearest = cKDTree(v).query(samples[near], distance_upper_bound=radius)
         keep = np.isfinite(d)
         keep[keep] = d[keep] <= radii[nearest[keep]]
-        pts.append(samples[near[keep]])
-        owner.append(np.full(int(keep.sum()), h))
-        vdist.append(d[keep])
+        return samples[near[keep]], np.full(int(keep.sum()), h), d[keep]
+
     depth = np.zeros(n)
     inside_count = np.zeros(n, np.int64)
-    if not pts or sum(len(p) for p in pts) == 0:
+    pts, owner, vdist = (np.concatenate(c)
+                         for c in zip(*threads.map(candidates, range(n)), strict=True))
+    if len(pts) == 0:
         return depth, inside_count
-    pts, owner, vdist = np.concatenate(pts), np.concatenate(owner), np.concatenate(vdist)
     offset = np.arange(n)[:, None] * spread * np.ones(3)  # (n, 3) along the diagonal
     all_v = (hand_vertices + offset[:, None]).reshape(-1, 3)
     all_f = (faces[None] + nv * np.arange(n)[:, None, None]).reshape(-1, 3)
@@ -1030,19 +1071,30 @@ def object_in_hand(
     cell = PARITY_CELL_FRACTION * float(np.median(np.ptp(tri, axis=1).max(axis=1)))
     parity = RayParity(all_v, all_f, cell=cell)
     moved = pts + offset[owner]
-    inside = _parity_near(parity, len(faces), moved, owner, 0).astype(bool)
+
+    def parity_of(rows: np.ndarray, axis: int) -> np.ndarray:
+        """_parity_near of the points ``rows`` (ascending), in threads.n parts of whole hands."""
+        if len(rows) == 0:
+            return np.zeros(0, np.int64)
+        own = owner[rows]  # ascending
+        at = own[np.linspace(0, len(rows), threads.n + 1).astype(np.int64)[1:-1]]
+        parts = [r for r in np.split(rows, np.unique(np.searchsorted(own, at))) if len(r)]
+        return np.concatenate(threads.map(
+            lambda r: _parity_near(parity, len(faces), moved[r], owner[r], axis), parts))
+
+    inside = parity_of(np.arange(len(moved)), 0).astype(bool)
     sel = np.flatnonzero(inside)  # the x-ray says inside: ask the y and z rays (2 of 3 votes)
-    votes = 1 + sum(_parity_near(parity, len(faces), moved[sel], owner[sel], a) for a in (1, 2))
+    votes = 1 + sum(parity_of(sel, a) for a in (1, 2))
     inside[sel] = votes >= 2
     inside_count = np.bincount(owner[inside], minlength=n).astype(np.int64)
-    for h in np.flatnonzero(inside_count):
+
+    def deepest(h: int) -> float:
         sel = inside & (owner == h)
         p, up = pts[sel], vdist[sel]
         v = hand_vertices[h]
         longest = float(_longest_edges(v[faces]).max())
         if up.max() - longest > exact_below:
-            depth[h] = up.max() - longest
-            continue
+            return up.max() - longest
         # branch and bound: exact distances in descending order of the upper bound, until
         # no remaining sample's upper bound can beat the deepest exact one
         order = np.argsort(-up, kind="stable")
@@ -1052,7 +1104,10 @@ def object_in_hand(
             if up[chunk[0]] <= best:
                 break
             best = max(best, float(_mesh_distance(p[chunk], v, faces, up[chunk]).max()))
-        depth[h] = best
+        return best
+
+    held = np.flatnonzero(inside_count)
+    depth[held] = threads.map(deepest, held)
     return depth, inside_count
 
 
@@ -1175,11 +1230,12 @@ def with_object_in_hand(
     surface: _Surface,
     which: np.ndarray | None = None,
     exact_below: float = np.inf,
+    threads: Threads | None = None,
 ) -> HandMeasures:
     """``m`` with ``object_in_hand_mm`` / ``object_inside`` measured (:func:`object_in_hand`)
     for the hands selected by ``which`` (n,) bool (all when None); NaN / -1 for the others.
     closed_vertices : (n, V', 3) closed hand surfaces; hand_faces, radii : of the closed hand;
-    exact_below : metres, see :func:`object_in_hand`."""
+    exact_below, threads : see :func:`object_in_hand`."""
     n = len(closed_vertices)
     which = np.ones(n, bool) if which is None else np.asarray(which, bool)
     depth = np.full(n, np.nan)
@@ -1187,7 +1243,7 @@ def with_object_in_hand(
     if which.any():
         d, c = object_in_hand(
             closed_vertices[which], hand_faces, surface.samples, surface.samples_tree, radii,
-            exact_below,
+            exact_below, threads,
         )
         depth[which], count[which] = d * 1e3, c
     return dataclasses.replace(m, object_in_hand_mm=depth, object_inside=count)
@@ -1225,15 +1281,20 @@ class _Surface:
             self.cloud = (np.asarray(points, np.float64), np.asarray(normals, np.float64))
             self.tree = cKDTree(self.cloud[0])
 
-    def signed(self, pts: np.ndarray) -> np.ndarray:
+    def signed(self, pts: np.ndarray, threads: Threads | None = None) -> np.ndarray:
         """Signed distance (negative inside) of pts (n, 3), metres: containment by ray
         parity, magnitude from the closest-point index (exact up to its documented bound;
-        :meth:`depth` refines the depths that decide acceptance)."""
+        :meth:`depth` refines the depths that decide acceptance). ``threads``: a mesh's
+        points in parts side by side (a cloud's field already uses every core)."""
         if self.mesh is None:
             return cloud_signed_distance(*self.cloud, pts, tree=self.tree)
-        inside = self.parity.contains(pts)
-        dist = self.index.distance(pts)
-        return np.where(inside, -dist, dist)
+
+        def signed(p: np.ndarray) -> np.ndarray:
+            inside = self.parity.contains(p)
+            dist = self.index.distance(p)
+            return np.where(inside, -dist, dist)
+
+        return (threads or Threads(1)).per_point(signed, pts)
 
     def nearest(self, pts: np.ndarray) -> np.ndarray:
         """(n, 3) nearest surface (or cloud) points to pts (n, 3)."""
@@ -1260,6 +1321,7 @@ def measure_hands(
     max_inside: float = np.inf,
     palm_centres: np.ndarray | None = None,
     approach: np.ndarray | None = None,
+    threads: Threads | None = None,
 ) -> HandMeasures:
     """Exact acceptance measurements of hands ``vertices`` (n, V, 3), object frame.
 
@@ -1269,14 +1331,16 @@ def measure_hands(
     Depths of hands with more than ``max_inside`` inside vertices (rejected anyway) stay the
     closest-point index's upper bound; all others are trimesh's exact closest points.
     ``palm_centres`` (n, 3) and ``approach`` (n, 3) give ``facing`` (ones when omitted).
+    ``threads`` (:class:`Threads`): the per-point tests in parts side by side (the same values).
     """
+    threads = threads or Threads(1)
     n, nv, _ = vertices.shape
     flat = vertices.reshape(-1, 3).astype(np.float64)
     sdf_flat = sdf_values.reshape(-1)
     band = PREFILTER_PITCHES * surface.pitch
     near = np.flatnonzero(sdf_flat < band + CONTACT_DISTANCE_M)
     signed = np.full(len(flat), np.inf)
-    signed[near] = surface.signed(flat[near])
+    signed[near] = surface.signed(flat[near], threads)
     signed = signed.reshape(n, nv)
     refine = (signed < 0) & ((signed < 0).sum(axis=1) <= max_inside)[:, None]
     if refine.any():
@@ -1291,7 +1355,7 @@ def measure_hands(
         cand = np.flatnonzero(sdf_flat < band + REGION_DISTANCE_M + 2 * surface.pitch)
         close = np.zeros(len(flat), bool)
         if len(cand):
-            close[cand] = region_index.distance(flat[cand]) <= REGION_DISTANCE_M
+            close[cand] = threads.per_point(region_index.distance, flat[cand]) <= REGION_DISTANCE_M
         region = close.reshape(n, nv).sum(axis=1)
     facing = np.ones(n)
     if palm_centres is not None and approach is not None:
@@ -1666,14 +1730,20 @@ def force_closure_energy(problem: _Problem, cand_points: torch.Tensor, cand_dist
     return (force * force).sum(dim=-1) + (torque * torque).sum(dim=-1)
 
 
+def _pose_of(problem: _Problem, logits, r6):
+    """Local joint angles (B, 15, 3), MANO pose (B, 45) and rotation (B, 3, 3) object_from_hand
+    of the optimised parameters (``logits`` in the joint-limit box, 6-D rotation ``r6``)."""
+    local = problem.lo + (problem.hi - problem.lo) * torch.sigmoid(logits)  # (B, 15, 3)
+    pose = torch.einsum("jab,njb->nja", problem.frames, local).reshape(-1, 45)
+    return local, pose, rotation_6d_to_matrix(r6)
+
+
 def _energy(problem: _Problem, logits, r6, transl, use_region: bool, shaped=None, held=None):
     """Total energy (B,), MANO pose (B, 45) and rotation (B, 3, 3) object_from_hand, with the
     optimisation subset's vertices posed by :class:`FastHand` for ``shaped``
     (``FastHand.shaped(betas)``; the mean hand when None). ``held``: object samples
     (B, K, 3) for the object-in-hand term (none when None)."""
-    local = problem.lo + (problem.hi - problem.lo) * torch.sigmoid(logits)  # (B, 15, 3)
-    pose = torch.einsum("jab,njb->nja", problem.frames, local).reshape(-1, 45)
-    rot = rotation_6d_to_matrix(r6)
+    local, pose, rot = _pose_of(problem, logits, r6)
     if shaped is None:
         b = pose.shape[0]
         shaped = (problem.fast.v.expand(b, -1, -1), problem.fast.joints.expand(b, -1, -1))
@@ -1754,15 +1824,24 @@ class _Rounds:
     have given in its turn; :meth:`close` cancels the batches started ahead and not taken and
     puts ``rng`` back where the last one taken left it, so every later draw of the caller is
     that of a run one batch at a time. Torch ops release the GIL: two batches side by side
-    take about 0.6x the time of one after the other on 2 cores (docs/hand_grasps.md)."""
+    take about 0.6x the time of one after the other on 2 cores (docs/hand_grasps.md).
+    ``threads`` > 1 optimises each batch in that many parts side by side (its hands split in
+    order, each part from its rows of the batch's draw): the whole batch's arithmetic, up to
+    rounding (:func:`synthesize_hand_grasps`, ``threads``)."""
 
     def __init__(self, problem: _Problem, rng: np.random.Generator, batch: int, steps: int,
-                 use_region: bool, betas_scale: float, rounds: int, parallel: int) -> None:
+                 use_region: bool, betas_scale: float, rounds: int, parallel: int,
+                 threads: int = 1) -> None:
         self.args = (problem, batch, steps, use_region, betas_scale)
         self.rng, self.rounds = rng, rounds
         self.parallel = max(1, min(int(parallel), rounds))
-        self.pool = (ThreadPoolExecutor(self.parallel, initializer=torch.set_num_threads,
-                                        initargs=(TORCH_THREADS,)) if self.parallel > 1 else None)
+        # each batch optimised in this many parts side by side: the hands are independent
+        # (per-hand energies, Adam per element), so the parts compute the whole batch's
+        # numbers, up to rounding: torch's kernels may sum in another order for another size
+        self.parts = [p for p in np.array_split(np.arange(batch), max(1, int(threads))) if len(p)]
+        workers = self.parallel * len(self.parts)
+        self.pool = (ThreadPoolExecutor(workers, initializer=torch.set_num_threads,
+                                        initargs=(TORCH_THREADS,)) if workers > 1 else None)
         self.cancel = threading.Event()
         self.ahead: list[tuple[Any, dict]] = []  # (future, rng state after its draws), in order
         self.drawn = 0
@@ -1774,12 +1853,18 @@ class _Rounds:
             return _optimise(problem, self.rng, batch, steps, use_region, betas_scale)
         while self.drawn < self.rounds and len(self.ahead) < self.parallel:
             init = _initialise(problem, self.rng, batch, betas_scale)
-            future = self.pool.submit(_optimise, problem, None, batch, steps, use_region,
-                                      init=init, cancel=self.cancel)
-            self.ahead.append((future, self.rng.bit_generator.state))
+            futures = [self.pool.submit(_optimise, problem, None, len(rows), steps, use_region,
+                                        init=tuple(x[rows] for x in init), cancel=self.cancel)
+                       for rows in self.parts]
+            self.ahead.append((futures, self.rng.bit_generator.state))
             self.drawn += 1
-        future, self.state = self.ahead.pop(0)
-        return future.result()
+        futures, self.state = self.ahead.pop(0)
+        parts = [f.result() for f in futures]
+        if any(p is None for p in parts):
+            return None
+        if len(parts) == 1:
+            return parts[0]
+        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
     def close(self) -> None:
         if self.pool is None:
@@ -1838,12 +1923,11 @@ def _optimise(
         if cancel is not None and cancel.is_set():
             return None
         scale = LR_FINAL + (1 - LR_FINAL) * 0.5 * (1 + math.cos(math.pi * step / max(steps, 1)))
-        energy, _, rot, rots, trans = _energy(problem, logits, r6, transl, use_region, shaped, held)
         if problem.obj_samples is not None and step % CAPSULE_REFRESH == 0:
-            held = refresh_held(rots, trans, rot)
-            energy, _, rot, rots, trans = _energy(
-                problem, logits, r6, transl, use_region, shaped, held
-            )
+            with torch.no_grad():  # the joints alone: the energy is computed with the new samples
+                _, pose, rot = _pose_of(problem, logits, r6)
+                held = refresh_held(*problem.fast.posed_joints(pose, shaped), rot)
+        energy = _energy(problem, logits, r6, transl, use_region, shaped, held)[0]
         grads = torch.autograd.grad(energy.sum(), params)
         adam.step(grads, [r * scale for r in rates])
     with torch.no_grad():
@@ -1927,6 +2011,7 @@ def synthesize_hand_grasps(
     rounds: int = 4,
     device: str = "cpu",
     parallel_rounds: int = 1,
+    threads: int = 1,
 ) -> HandGrasps:
     """``num`` hand grasps of one object in free space, where people hold it.
 
@@ -1970,6 +2055,15 @@ def synthesize_hand_grasps(
     parallel_rounds : batches optimised side by side on threads (1: one after the other). The
         hands, and what is left drawn from ``rng``, are the same either way (:class:`_Rounds`);
         for a caller that would leave cores idle (``cograsp infer``), not for workers in a pool
+    threads : each batch optimised and measured in this many parts side by side on threads
+        (1: all on the caller's thread); for one synthesis on an otherwise idle machine, not
+        for workers that already fill the cores. Each hand's arithmetic does not depend on the
+        others', so the measurement's parts give the same answers bit for bit; the
+        optimisation's parts are smaller batches, which torch's vectorised kernels can round
+        differently (a batch of 64 in two parts of 32 gave the same hands bit for bit; 48 in
+        two of 24 did not, the poses about 1e-7 apart after 150 steps): the hands then differ
+        from one thread's in their last bits, and on rare hands at a threshold, in acceptance.
+        The draws from ``rng`` are the same either way
 
     Raises ConfigError for invalid parameters, MeshError for unusable geometry; a shortfall
     is reported in the result (``outcome="shortfall"``), never raised.
@@ -1979,7 +2073,7 @@ def synthesize_hand_grasps(
     if num < 1:
         problems.append(f"num must be >= 1, got {num}")
     for name, value in (("steps", steps), ("batch", batch), ("rounds", rounds),
-                        ("parallel_rounds", parallel_rounds)):
+                        ("parallel_rounds", parallel_rounds), ("threads", threads)):
         if value < 1:
             problems.append(f"{name} must be >= 1, got {value}")
     if not max_penetration_mm >= 0:
@@ -2089,9 +2183,11 @@ def synthesize_hand_grasps(
         "object_in_hand": 0,
     }
     opt_s = meas_s = 0.0
-    threads = torch.get_num_threads()
+    torch_threads = torch.get_num_threads()
     torch.set_num_threads(TORCH_THREADS)
-    batches = _Rounds(problem, rng, batch, steps, use_region, betas_scale, rounds, parallel_rounds)
+    batches = _Rounds(problem, rng, batch, steps, use_region, betas_scale, rounds, parallel_rounds,
+                      threads)
+    measure_threads = Threads(threads)
     try:  # nothing below draws from torch: every draw is from rng
         for _ in range(rounds):
             t1 = time.perf_counter()
@@ -2106,6 +2202,7 @@ def synthesize_hand_grasps(
                 MAX_INSIDE_FRACTION * model.n_vertices,
                 res["vertices"][:, palm_ids].mean(axis=1),
                 res["approach"],
+                measure_threads,
             )
             opt_s += t2 - t1
             ok = accepted_mask(m, model.n_vertices, max_penetration_mm, min_contacts)
@@ -2113,7 +2210,7 @@ def synthesize_hand_grasps(
             closed = model.closed_vertices(res["vertices"])
             m = with_object_in_hand(
                 m, closed, closed_faces, radii, surface,
-                which=ok, exact_below=1e-3 * max_object_in_hand_mm,
+                which=ok, exact_below=1e-3 * max_object_in_hand_mm, threads=measure_threads,
             )
             both = accepted_mask(
                 m, model.n_vertices, max_penetration_mm, min_contacts, max_object_in_hand_mm
@@ -2153,7 +2250,8 @@ def synthesize_hand_grasps(
                 break
     finally:
         batches.close()
-        torch.set_num_threads(threads)
+        measure_threads.close()
+        torch.set_num_threads(torch_threads)
 
     merged = {k: np.concatenate([d[k] for d in kept]) for k in kept[0]}
     order = np.lexsort((merged["order"], merged["energy"]))[:num]

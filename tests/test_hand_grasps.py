@@ -22,6 +22,7 @@ from cograsp.datagen.hand_grasps import (
     FastHand,
     HandGrasps,
     RayParity,
+    Threads,
     _parity_near,
     _Surface,
     accepted_mask,
@@ -33,6 +34,7 @@ from cograsp.datagen.hand_grasps import (
     hand_interior_radii,
     hand_point_ids,
     measure_hands,
+    mesh_region_index,
     object_in_hand,
     object_in_hand_certified,
     object_in_hand_ref,
@@ -198,6 +200,8 @@ def test_fast_hand_equals_forward(model):
     _, rots, joints = fast.pose(pose, fast.shaped(betas))
     torch.testing.assert_close(joints, out.joints, atol=1e-6, rtol=0)
     torch.testing.assert_close(rots, out.joint_transforms[..., :3, :3], atol=1e-6, rtol=0)
+    alone = fast.posed_joints(pose, fast.shaped(betas))  # the refresh step's: the same numbers
+    assert torch.equal(alone[0], rots) and torch.equal(alone[1], joints)
 
 
 def _posed_hands(model, n, rng, betas_scale=1.0):
@@ -267,6 +271,39 @@ def test_object_in_hand_equals_reference(model, builtin_records):
     # within 1 um: trimesh's closest point can miss the nearest triangle by a hair; ours
     # tests every triangle that the bound cannot exclude
     np.testing.assert_allclose(fast[0], ref[0], atol=1e-6)
+
+
+@pytest.mark.parametrize("n_threads", [2, 3])
+def test_object_in_hand_on_threads_gives_the_same_answers(model, builtin_records, n_threads):
+    """The object-in-hand test in parts side by side (samples, rays and depths of whole hands
+    per part): the same depths and counts, bit for bit, as on one thread, for hands that hold
+    part of the mug and hands that hold none; the same for the exact acceptance measures."""
+    rec = builtin_records["builtin/mug-0"]
+    rng = np.random.default_rng(6)
+    hands = _hands_pushed_into(model, rec, 7, rng, seed=6)
+    hands[-1] += 0.5  # far away: no sample near it
+    samples = object_samples(rec.volume_vertices, rec.volume_faces, rng)
+    faces = model.closed_faces.numpy()
+    radii = hand_interior_radii(model)
+    one = object_in_hand(hands, faces, samples, cKDTree(samples), radii)
+    threads = Threads(n_threads)
+    try:
+        many = object_in_hand(hands, faces, samples, cKDTree(samples), radii, threads=threads)
+        assert (one[1] > 0).sum() >= 3 and one[1][-1] == 0, one  # both kinds of hand
+        np.testing.assert_array_equal(many[0], one[0])
+        np.testing.assert_array_equal(many[1], one[1])
+        surface = _Surface(rec.volume_vertices, rec.volume_faces, samples=samples)
+        posed = hands[:, : model.n_vertices]  # the open hand's vertices come first
+        field = surface.signed(posed.reshape(-1, 3)).reshape(len(hands), -1)
+        index = mesh_region_index(rec.vertices, rec.faces, rec.region_mask, 0.003)
+        groups = vertex_groups(model)
+        m1 = measure_hands(posed, field, surface, groups, index)
+        m2 = measure_hands(posed, field, surface, groups, index, threads=threads)
+        assert m1.inside.sum() > 0 and m1.region.sum() > 0
+        for f in dataclasses.fields(m1):
+            np.testing.assert_array_equal(getattr(m2, f.name), getattr(m1, f.name), err_msg=f.name)
+    finally:
+        threads.close()
 
 
 def test_parity_near_meets_the_same_triangles_as_the_whole_batch(model):
@@ -622,11 +659,38 @@ def test_batches_side_by_side_give_the_same_hands_and_draws(model, builtin_recor
     np.testing.assert_array_equal(after_two, after_one)  # the batches drawn ahead were put back
 
 
+@pytest.mark.parametrize("threads, parallel", [(2, 1), (3, 1), (2, 2)])
+def test_batches_in_parts_give_the_same_hands_and_draws(model, builtin_records, threads, parallel):
+    """Each batch optimised in parts side by side (``threads``; 8 hands in 3 parts is uneven),
+    alone or with batches side by side, and measured in parts: the same hands as one thread
+    up to rounding (parts of 4 or 3 hands round differently from 8), the same accepted hands,
+    reasons and counts, and what the caller draws next bit for bit."""
+    rec = builtin_records["builtin/mug-0"]
+    got = {}
+    for t, p in ((1, 1), (threads, parallel)):
+        rng = np.random.default_rng(3)
+        hg = synthesize_hand_grasps(
+            model, rec.volume_vertices, rec.volume_faces, 200, rng, render_vertices=rec.vertices,
+            render_faces=rec.faces, region_mask=rec.region_mask, steps=40, batch=8, rounds=3,
+            parallel_rounds=p, threads=t)
+        got[t, p] = (hg, rng.random(4))
+    (one, after_one), (many, after_many) = got[1, 1], got[threads, parallel]
+    assert one.n_accepted >= 2 and one.stats["n_tried"] == 24
+    assert np.isfinite(one.object_in_hand_mm).all() and (one.object_in_hand_mm > 0).any()
+    for field in FIELDS:  # metres, radians, mm, counts: rounding, not another optimum
+        np.testing.assert_allclose(getattr(many, field), getattr(one, field), rtol=1e-4, atol=1e-4,
+                                   err_msg=field)
+    np.testing.assert_array_equal(many.contact_vertices, one.contact_vertices)
+    assert many.message == one.message and many.stats["rejections"] == one.stats["rejections"]
+    np.testing.assert_array_equal(after_many, after_one)
+
+
 def test_batches_side_by_side_refuse_a_bad_count(model, builtin_records):
     rec = builtin_records["builtin/mug-0"]
-    with pytest.raises(ConfigError, match="parallel_rounds"):
-        synthesize_hand_grasps(model, rec.volume_vertices, rec.volume_faces, 2,
-                               np.random.default_rng(0), parallel_rounds=0)
+    for name in ("parallel_rounds", "threads"):
+        with pytest.raises(ConfigError, match=name):
+            synthesize_hand_grasps(model, rec.volume_vertices, rec.volume_faces, 2,
+                                   np.random.default_rng(0), **{name: 0})
 
 
 def test_cloud_only_mode(model, builtin_records):
