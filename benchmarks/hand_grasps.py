@@ -62,6 +62,13 @@ side by side in one run (the ``mode`` column; prior off has no region term and r
 
     python benchmarks/hand_grasps.py --no-off --force-closure 0,100 --ycb all --num 10
 
+``--object-in-hand-check samples,dense`` does the same for the object-in-hand check (the
+``check`` column), crossed with both; with all three, one run sets every opt-in against the
+default on the same seeds, the targets' trade-off side by side:
+
+    python benchmarks/hand_grasps.py --no-off --steps 60 --off-region near,strict \
+        --force-closure 0,100 --object-in-hand-check samples,dense
+
 ``--threads 1,2`` does the same for the synthesiser's ``threads`` (each batch optimised and
 measured in that many parts side by side; the ``thr`` column). Whether the hands are the same
 bit for bit as the first count's is printed per object (the optimisation's parts can round
@@ -290,8 +297,10 @@ def main() -> None:
     parser.add_argument("--no-builtin", action="store_true", help="skip the built-in objects")
     parser.add_argument("--sweep", type=int, default=0,
                         help="instead: the two-way depth of about this many hands over the objects")
-    parser.add_argument("--object-in-hand-check", default="samples", choices=("samples", "dense"),
-                        help="the synthesiser's object-in-hand check (hands.object_in_hand_check)")
+    parser.add_argument("--object-in-hand-check", default="samples",
+                        help="the synthesiser's object-in-hand check(s), comma-separated: samples, dense "
+                             "(hands.object_in_hand_check); with two, each object runs under both, side by "
+                             "side (the sweep takes the first)")
     parser.add_argument("--hold-friction", default="1",
                         help="comma-separated hand frictions for the hold test: the first fills the hold "
                              "columns, each other adds held@F (e.g. 1,3: DexGraspNet's validator uses 3)")
@@ -312,6 +321,9 @@ def main() -> None:
     modes = tuple(m for m in args.off_region.split(",") if m)
     if not modes or set(modes) - set(OFF_REGION_MODES):
         parser.error(f"--off-region: any of {', '.join(OFF_REGION_MODES)}, got {args.off_region!r}")
+    checks = tuple(c for c in args.object_in_hand_check.split(",") if c)
+    if not checks or set(checks) - {"samples", "dense"}:
+        parser.error(f"--object-in-hand-check: any of samples, dense, got {args.object_in_hand_check!r}")
     ycb_ids = "all" if args.ycb == "all" else tuple(i for i in args.ycb.split(",") if i)
     frictions = number_list(parser, "--hold-friction", args.hold_friction,
                             lambda f: 0 <= f <= MAX_FRICTION, f"in [0, {MAX_FRICTION:g}]")
@@ -321,7 +333,7 @@ def main() -> None:
     if args.sweep:
         with tempfile.TemporaryDirectory() as tmp:
             sweep(model, objects(Path(tmp), ycb_ids, not args.no_builtin), args.sweep,
-                  args.steps, args.batch, args.object_in_hand_check, modes[0], fcs[0])
+                  args.steps, args.batch, checks[0], modes[0], fcs[0])
         return
     if args.metrics:
         print(f"{'object':28s} {'prior':5s} {'h-in-o':>6s} {'o-in-h':>6s} {'q std':>5s} "
@@ -338,7 +350,7 @@ def main() -> None:
                     print(f"{rec.object_id:28s} {'on' if prior else 'off':5s} {metrics_row(m)}")
         return
     header = (
-        f"{'object':28s} {'prior':5s} {'mode':6s} {'fc':>5s} {'thr':>3s} {'outcome':9s} {'kept':>4s} "
+        f"{'object':28s} {'prior':5s} {'mode':6s} {'fc':>5s} {'check':7s} {'thr':>3s} {'outcome':9s} {'kept':>4s} "
         f"{'field':>6s} "
         f"{'opt':>6s} {'meas':>5s} {'acc/s':>6s} {'reject':>6s} {'sdf q':>6s} "
         f"{'sdf f+b':>7s} {'region':>6s} {'contact':>7s} {'area':>5s} "
@@ -349,9 +361,10 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for rec in objects(Path(tmp), ycb_ids, not args.no_builtin, decompose=True):
-            runs = [(True, m, w) for m in modes for w in fcs] + ([] if args.no_off else [(False, "near", 0.0)])
+            runs = ([(True, m, w, c) for m in modes for w in fcs for c in checks]
+                    + ([] if args.no_off else [(False, "near", 0.0, checks[0])]))
             first: dict[tuple, tuple] = {}  # per run: the first thread count's hands and hold columns
-            for (prior, mode, fc), threads in ((r, t) for r in runs for t in thread_counts):
+            for (prior, mode, fc, check), threads in ((r, t) for r in runs for t in thread_counts):
                 hg = synthesize_hand_grasps(
                     model,
                     rec.volume_vertices,
@@ -365,7 +378,7 @@ def main() -> None:
                     steps=args.steps,
                     batch=args.batch,
                     rounds=args.rounds,
-                    object_in_hand_check=args.object_in_hand_check,
+                    object_in_hand_check=check,
                     off_region=mode,
                     force_closure=fc,
                     threads=threads,
@@ -379,8 +392,8 @@ def main() -> None:
                 contact = contact_share(rec, hg.vertices) if hg.n_accepted else float("nan")
                 m = kept_metrics(model, rec, hg.vertices, hg.pose, hg.betas, hg.penetration_mm)
                 repeat = False
-                if (prior, mode, fc) in first:  # another thread count: the same hands?
-                    seen, h = first[(prior, mode, fc)]
+                if (prior, mode, fc, check) in first:  # another thread count: the same hands?
+                    seen, h = first[(prior, mode, fc, check)]
                     same = seen.vertices.shape == hg.vertices.shape
                     diff = float(np.abs(seen.vertices - hg.vertices).max()) if same and len(hg.vertices) else 0.0
                     repeat = same and diff == 0.0 and np.array_equal(seen.pose, hg.pose)
@@ -391,12 +404,12 @@ def main() -> None:
                           flush=True)
                 if not repeat:
                     h = hold_columns(rec, hg.vertices, bones, frictions)
-                    first.setdefault((prior, mode, fc), (hg, h))
-                rows.append(((prior, mode, fc, threads), rate, reject, region, contact, m["o_in_h"], h["hold"],
+                    first.setdefault((prior, mode, fc, check), (hg, h))
+                rows.append(((prior, mode, fc, check, threads), rate, reject, region, contact, m["o_in_h"], h["hold"],
                              h["eject"], h["held"], h["n"], *(h[k] for k in extra)))
                 if args.save:
                     args.save.mkdir(parents=True, exist_ok=True)
-                    suffix = ("" if mode == "near" else f"_{mode}") + (f"_fc{fc:g}" if fc else "")
+                    suffix = ("" if mode == "near" else f"_{mode}") + (f"_fc{fc:g}" if fc else "") + ("_dense" if check == "dense" else "")
                     np.savez(args.save / f"{rec.object_id.replace('/', '_')}_{int(prior)}{suffix}.npz",
                              vertices=hg.vertices, pose=hg.pose, betas=hg.betas,
                              pen=hg.penetration_mm)
@@ -405,7 +418,7 @@ def main() -> None:
                              + "".join(f" {h[k]:>4d}/{h['n']:<4d}" for k in extra))
                 print(
                     f"{rec.object_id:28s} {'on' if prior else 'off':5s} {mode if prior else '-':6s} "
-                    f"{fc:5g} {threads:3d} {hg.outcome:9s} "
+                    f"{fc:5g} {check:7s} {threads:3d} {hg.outcome:9s} "
                     f"{hg.n_accepted:4d} {s['field_s']:6.2f} {s['optimise_s']:6.2f} "
                     f"{s['measure_s']:5.2f} {rate:6.1f} {reject:6.2f} {s['sdf_query_s']:6.2f} "
                     f"{alone:7.2f} {region:6.2f} {contact:7.2f} {region_area(rec):5.2f} "
@@ -414,14 +427,14 @@ def main() -> None:
                 )
     for key in dict.fromkeys(r[0] for r in rows):
         sel = [r for r in rows if r[0] == key]
-        prior, mode, fc, threads = key
+        prior, mode, fc, check, threads = key
         if sel:
             med = np.nanmedian(np.array([r[1:] for r in sel]), axis=0)
             shares = [r[4] for r in sel if np.isfinite(r[4])]
             low = f"{min(shares):.2f}" if shares else "n/a"
             print(
                 f"{'median':28s} {'on' if prior else 'off':5s} {mode if prior else '-':6s} "
-                f"{fc:5g} {threads:3d} acc/s {med[0]:.1f}  "
+                f"{fc:5g} {check:7s} {threads:3d} acc/s {med[0]:.1f}  "
                 f"reject {med[1]:.2f}  region {med[2]:.2f} (pooled mean "
                 f"{np.mean([r[3] for r in sel]):.2f})  contact {med[3]:.2f} (lowest {low})  o-in-h max "
                 f"{np.nanmax([r[5] for r in sel]):.1f} mm  hold {med[5]:.2f} (pooled "
