@@ -69,6 +69,14 @@ default on the same seeds, the targets' trade-off side by side:
     python benchmarks/hand_grasps.py --no-off --steps 60 --off-region near,strict \
         --force-closure 0,100 --object-in-hand-check samples,dense
 
+``--keep-held`` synthesises as ``hands.keep_held`` does, the hold test inside the rounds on
+the accepted hands until ``--num`` hold (every delivered hand held): per object, the hands
+delivered, held of tested and the tests' seconds; the hold columns are then over every hand
+tested (``eject`` is not measured). Against the filter it replaced (the delivered hands
+tested afterwards, the plain run's ``hold`` x ``kept``):
+
+    python benchmarks/hand_grasps.py --no-off --num 10 --rounds 8 [--keep-held]
+
 ``--threads 1,2`` does the same for the synthesiser's ``threads`` (each batch optimised and
 measured in that many parts side by side; the ``thr`` column). Whether the hands are the same
 bit for bit as the first count's is printed per object (the optimisation's parts can round
@@ -105,6 +113,7 @@ from cograsp.datagen.hand_grasps import (
 from cograsp.datagen.hand_hold import (
     HOLD_MAX_DISPLACEMENT_M,
     MAX_FRICTION,
+    HoldFilter,
     HoldSim,
     hand_bones,
     hold_test,
@@ -314,6 +323,9 @@ def main() -> None:
     parser.add_argument("--threads", default="1",
                         help="the synthesiser's threads, comma-separated (each batch in that many parts "
                              "side by side; the same hands); with two, each object runs under both")
+    parser.add_argument("--keep-held", action="store_true",
+                        help="synthesise with the hold test inside (hands.keep_held: rounds go on until "
+                             "--num hands hold); the hold columns are then over every hand tested")
     args = parser.parse_args()
     thread_counts = [int(t) for t in number_list(parser, "--threads", args.threads,
                                                  lambda t: t >= 1 and t == int(t), "whole numbers >= 1")]
@@ -382,6 +394,8 @@ def main() -> None:
                     off_region=mode,
                     force_closure=fc,
                     threads=threads,
+                    keep=(keep := HoldFilter(SimObject.from_record(rec), bones, frictions[0])
+                          if args.keep_held else None),
                 )
                 s = hg.stats
                 work = s["optimise_s"] + s["measure_s"]
@@ -402,7 +416,13 @@ def main() -> None:
                              f"other hands ({len(hg.vertices)} against {len(seen.vertices)}"
                              + (f", vertices up to {1e6 * diff:.3g} um apart)" if same else ")")),
                           flush=True)
-                if not repeat:
+                if keep is not None:  # every delivered hand held: the rate over the hands tested
+                    h = {"hold": keep.rate, "eject": float("nan"), "held": keep.held, "n": keep.tested,
+                         "hold_s": keep.seconds / max(keep.tested, 1), **{k: 0 for k in extra}}
+                    print(f"{rec.object_id}: keep_held: {hg.n_accepted} delivered, {keep.held} of "
+                          f"{keep.tested} tested held, {keep.seconds:.1f} s of hold tests, "
+                          f"{hg.stats['n_tried']} optimised", flush=True)
+                elif not repeat:
                     h = hold_columns(rec, hg.vertices, bones, frictions)
                     first.setdefault((prior, mode, fc, check), (hg, h))
                 rows.append(((prior, mode, fc, check, threads), rate, reject, region, contact, m["o_in_h"], h["hold"],

@@ -165,7 +165,9 @@ class HandsConfig:
     n_points: int = opt(256, "points in the hand cloud PC^h (a fixed subset of the hand vertices)", low=16, high=100_000)
     hold_test: bool = opt(False, "PyBullet hold test of every delivered hand (hands.h5 held): the hand fixed, gravity "
                                  "along +-x, +-y, +-z for 1 s each; held if the object's centre stays within 2 cm")
-    keep_held: bool = opt(False, "keep only the hands that pass the hold test (runs it; fewer than num is a shortfall)")
+    keep_held: bool = opt(False, "deliver only hands that pass the hold test: it runs inside the synthesis on the "
+                                 "accepted hands, lowest energy first, and rounds go on until num hold (fewer "
+                                 "within hands.rounds is a shortfall; about 1 in 3 accepted hands holds)")
     hold_friction: float = opt(1.0, "hold test: the hand's lateral friction (times the object's 1.0; human skin "
                                     "on most objects 0.5-1; DexGraspNet's validator uses 3.0)",
                                low=0.0, high=10.0, digest=False)

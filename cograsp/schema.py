@@ -212,7 +212,9 @@ HANDS = FileKind(
         Dataset("energy", "f4", ("N",), "final optimisation energy"),
         Dataset("held", "b1", ("N",), "passed the PyBullet hold test (hands.hold_test; docs/hand_grasps.md): "
                 "the object's centre stayed within 2 cm under gravity along +-x, +-y, +-z for 1 s each; "
-                "written with attributes hold_rate, n_tested, n_held, hold_params; since cograsp/1.3",
+                "written with attributes hold_rate, n_tested, n_held, hold_params; with hands.keep_held every "
+                "row is true and the attributes count every accepted hand tested during the synthesis; "
+                "since cograsp/1.3",
                 optional=True),
     ),
     attrs={"hand_model": "open asset id or 'mano' (user file)", "prior": "human-preference prior on/off",

@@ -227,7 +227,7 @@ def hand_model_id(model) -> str:
 
 
 def hand_grasps_for(rec: ObjectRecord, cfg, n: int, rng, *, region_mask=None, model,
-                    region_points=None, points=None, normals=None):
+                    region_points=None, points=None, normals=None, keep=None):
     """``n`` hand grasps of object ``rec`` with the hand stage's settings (``cfg``: the
     ``hands`` config section), from ``rng``, steered to ``region_mask`` ((F,) bool over the
     render faces; None: anywhere). The hand stage and the blind selection/evaluation hands
@@ -235,7 +235,9 @@ def hand_grasps_for(rec: ObjectRecord, cfg, n: int, rng, *, region_mask=None, mo
 
     Cloud mode (what a robot sees): ``points``, ``normals`` (P, 3), e.g. completion.h5's, and
     no mesh (the object's volume unused; acceptance against the cloud), steered to
-    ``region_points`` ((R, 3), e.g. :func:`hands_region` with ``cloud``) instead of faces."""
+    ``region_points`` ((R, 3), e.g. :func:`hands_region` with ``cloud``) instead of faces.
+    ``keep``: the synthesiser's further test of accepted hands (the hold test for
+    ``hands.keep_held``, :class:`~cograsp.datagen.hand_hold.HoldFilter`)."""
     from cograsp.datagen.hand_grasps import synthesize_hand_grasps
 
     cloud = points is not None
@@ -247,7 +249,7 @@ def hand_grasps_for(rec: ObjectRecord, cfg, n: int, rng, *, region_mask=None, mo
         prior=cfg.prior, max_penetration_mm=cfg.max_penetration_mm,
         max_object_in_hand_mm=cfg.max_object_in_hand_mm, object_in_hand_check=cfg.object_in_hand_check,
         min_contacts=cfg.min_contacts, betas_scale=cfg.betas_scale, off_region=cfg.off_region,
-        force_closure=cfg.force_closure, steps=cfg.steps, batch=cfg.batch, rounds=cfg.rounds)
+        force_closure=cfg.force_closure, steps=cfg.steps, batch=cfg.batch, rounds=cfg.rounds, keep=keep)
 
 
 def hands_fingerprint(cfg) -> str | None:
@@ -265,6 +267,8 @@ def hands_fingerprint(cfg) -> str | None:
         marks.append(f"force_closure={h.force_closure:g}")
     if (h.hold_test or h.keep_held) and h.hold_friction != 1.0:  # the tested hands' held column
         marks.append(f"hold_friction={h.hold_friction:g}")
+    if h.keep_held:  # since 2026-12-25 synthesis goes on until num hands hold (before: a filter)
+        marks.append("keep_held=until_num")
     return ";".join(marks) or None
 
 
@@ -294,7 +298,13 @@ def hands_stage(ctx: UnitContext) -> Product:
     else:
         region, region_source = hands_region(rec, predicted["predicted"].astype(bool), cfg.region)
         steer = {"region_mask": region}
-    hands = hand_grasps_for(rec, cfg, cfg.num, ctx.rng(), model=model, **steer, **cloud)
+    keep = None
+    if cfg.keep_held:  # the hold test inside the synthesis: rounds go on until num hands hold
+        from cograsp.datagen.hand_hold import HoldFilter, hand_bones
+        from cograsp.datagen.physics import SimObject
+
+        keep = HoldFilter(SimObject.from_record(rec), hand_bones(model), cfg.hold_friction)
+    hands = hand_grasps_for(rec, cfg, cfg.num, ctx.rng(), model=model, **steer, **cloud, keep=keep)
     if region is not None and not hands.region_used:  # hands.prior off: no region steered them
         region_source = "none"
     arrays = {
@@ -317,16 +327,14 @@ def hands_stage(ctx: UnitContext) -> Product:
              "n_accepted": int(hands.n_accepted), "outcome": hands.outcome,
              "message": hands.message, "params": json.dumps(hands.params, default=float)}
     stats = {"timings": hands.stats}
-    if cfg.hold_test or cfg.keep_held:
-        arrays, hold_attrs, stats["hold_s"] = hold_hands(rec, model, arrays, cfg.keep_held,
-                                                         friction=cfg.hold_friction)
+    if keep is not None:  # every delivered hand held; the rate over every hand tested
+        arrays["held"] = np.ones(len(arrays["vertices"]), bool)
+        attrs.update({"hold_rate": keep.rate, "n_tested": int(keep.tested), "n_held": int(keep.held),
+                      "hold_params": json.dumps(keep.params, default=float)})
+        stats["hold_s"] = keep.seconds
+    elif cfg.hold_test:
+        arrays, hold_attrs, stats["hold_s"] = hold_hands(rec, model, arrays, friction=cfg.hold_friction)
         attrs.update(hold_attrs)
-        if cfg.keep_held:
-            n = int(hold_attrs["n_held"])
-            attrs["n_accepted"] = n
-            attrs["outcome"] = "ok" if n >= cfg.num else "shortfall"
-            attrs["message"] = (f"{hands.message}; {n} of {hold_attrs['n_tested']} passed the hold "
-                                "test (hands.keep_held: only those kept)")
     return Product(arrays, attrs, stats)
 
 
@@ -335,24 +343,16 @@ def hands_reads(cfg) -> tuple[str, ...]:
     return ("object", "region", "completion") if cfg.hands.source == "complete" else ("object", "region")
 
 
-# the hands.h5 datasets with one row per hand (filtered together by hands.keep_held)
-PER_HAND = ("pose", "betas", "global_orient", "transl", "vertices", "keypoints", "approach",
-            "penetration_mm", "object_in_hand_mm", "contact_vertices", "region_vertices", "energy",
-            "held")
-
-
-def hold_hands(rec: ObjectRecord, model, arrays: dict, keep_held: bool, friction: float = 1.0):
+def hold_hands(rec: ObjectRecord, model, arrays: dict, friction: float = 1.0):
     """The hold test (:func:`cograsp.datagen.hand_hold.hold_test`) of the hands in ``arrays``
-    (hands.h5 datasets) around object ``rec``: returns the arrays with ``held`` added (only the
-    held rows when ``keep_held``), the hold attributes (hold_rate and counts over the hands
-    tested, the test's settings as JSON) and the test's seconds."""
+    (hands.h5 datasets) around object ``rec`` (``hands.hold_test``): returns the arrays with
+    ``held`` added, the hold attributes (hold_rate and counts over the hands tested, the test's
+    settings as JSON) and the test's seconds."""
     from cograsp.datagen.hand_hold import hand_bones, hold_test
     from cograsp.datagen.physics import SimObject
 
     hold = hold_test(SimObject.from_record(rec), arrays["vertices"], hand_bones(model), friction=friction)
     arrays = {**arrays, "held": hold.held.astype(bool)}
-    if keep_held:
-        arrays = {k: (v[hold.held] if k in PER_HAND else v) for k, v in arrays.items()}
     attrs = {"hold_rate": hold.rate, "n_tested": int(len(hold.held)),
              "n_held": int(hold.held.sum()), "hold_params": json.dumps(hold.params, default=float)}
     return arrays, attrs, hold.seconds

@@ -53,6 +53,7 @@ import os
 import threading
 import time
 import weakref
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
@@ -2012,6 +2013,7 @@ def synthesize_hand_grasps(
     device: str = "cpu",
     parallel_rounds: int = 1,
     threads: int = 1,
+    keep: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> HandGrasps:
     """``num`` hand grasps of one object in free space, where people hold it.
 
@@ -2064,6 +2066,12 @@ def synthesize_hand_grasps(
         two of 24 did not, the poses about 1e-7 apart after 150 steps): the hands then differ
         from one thread's in their last bits, and on rare hands at a threshold, in acceptance.
         The draws from ``rng`` are the same either way
+    keep : a further test of accepted hands, for a test too costly to run on every hand (the
+        hold test: ``hands.keep_held``): called with the float32 vertices (k, V, 3) of a round's
+        accepted hands, lowest energy first, at most as many as are still missing, and
+        returning (k,) bool; only hands that pass are delivered, and rounds go on until ``num``
+        have passed (or ``rounds`` are spent: a shortfall). ``stats["keep"]`` counts the hands
+        tested and passed; None (the default): every accepted hand counts
 
     Raises ConfigError for invalid parameters, MeshError for unusable geometry; a shortfall
     is reported in the result (``outcome="shortfall"``), never raised.
@@ -2173,7 +2181,7 @@ def synthesize_hand_grasps(
     palm_ids = model.faces[model.palm_faces].reshape(-1).cpu().numpy()
 
     kept: list[dict[str, np.ndarray]] = []
-    n_accepted = n_tried = 0
+    n_accepted = n_tried = n_passed = 0  # n_passed: accepted hands that also passed keep
     reasons = {
         "penetration": 0,
         "inside": 0,
@@ -2182,6 +2190,8 @@ def synthesize_hand_grasps(
         "facing": 0,
         "object_in_hand": 0,
     }
+    kept_tested = kept_passed = 0
+    keep_s = 0.0
     opt_s = meas_s = 0.0
     torch_threads = torch.get_num_threads()
     torch.set_num_threads(TORCH_THREADS)
@@ -2233,6 +2243,27 @@ def synthesize_hand_grasps(
                 ((m.group_contacts[:, 0] == 0) | ~(m.group_contacts[:, 1:5] > 0).any(1)).sum()
             )
             reasons["facing"] += int((m.facing < MIN_FACING).sum())
+            if keep is not None and ok.any():  # the costly test, on as few hands as it takes
+                t3 = time.perf_counter()
+                cand = np.flatnonzero(ok)
+                cand = cand[np.lexsort((cand, res["energy"][cand]))]
+                passed = np.zeros(len(ok), bool)
+                start = 0
+                while start < len(cand) and passed.sum() < num - n_passed:
+                    rows = cand[start : start + num - n_passed - int(passed.sum())]
+                    verdict = np.asarray(keep(res["vertices"][rows].astype(np.float32)), bool)
+                    if verdict.shape != (len(rows),):
+                        raise ConfigError(f"synthesize_hand_grasps: keep returned shape {verdict.shape} "
+                                          f"for {len(rows)} hands")
+                    passed[rows] = verdict
+                    start += len(rows)
+                kept_tested += start
+                kept_passed += int(passed.sum())
+                n_accepted += int(ok.sum())
+                ok = passed
+                keep_s += time.perf_counter() - t3
+            elif keep is not None:
+                n_accepted += int(ok.sum())
             idx = np.flatnonzero(ok)
             kept.append(
                 {
@@ -2245,8 +2276,10 @@ def synthesize_hand_grasps(
                 }
             )
             n_tried += batch
-            n_accepted += len(idx)
-            if n_accepted >= num:
+            n_passed += len(idx)
+            if keep is None:
+                n_accepted = n_passed
+            if n_passed >= num:
                 break
     finally:
         batches.close()
@@ -2266,18 +2299,21 @@ def synthesize_hand_grasps(
     )
     outcome = "ok" if n_out >= num else "shortfall"
     rate = n_accepted / max(n_tried, 1)
+    kept_text = (f"; {kept_passed} of the {kept_tested} accepted hands tested passed the keep test"
+                 if keep is not None else "")
     if outcome == "ok":
         message = (
             f"{n_out} hand grasps delivered ({n_accepted} of {n_tried} optimised hands "
-            f"accepted, {100 * rate:.0f}%)"
+            f"accepted, {100 * rate:.0f}%{kept_text})"
         )
     else:
         message = (
-            f"only {n_out} of {num} hand grasps accepted after {n_tried} optimised hands "
-            f"in {len(kept)} round(s) of {batch} (rejections: penetration "
+            f"only {n_out} of {num} hand grasps {'passed' if keep is not None else 'accepted'} after "
+            f"{n_tried} optimised hands in {len(kept)} round(s) of {batch} (rejections: penetration "
             f"{reasons['penetration']}, inside count {reasons['inside']}, contacts "
             f"{reasons['contacts']}, thumb/finger {reasons['thumb_finger']}, facing "
-            f"{reasons['facing']}, object in hand {reasons['object_in_hand']} of the rest)"
+            f"{reasons['facing']}, object in hand {reasons['object_in_hand']} of the rest"
+            f"{kept_text})"
         )
     stats.update(
         {
@@ -2288,6 +2324,8 @@ def synthesize_hand_grasps(
             "n_tried": n_tried,
             "n_accepted_total": n_accepted,
             "rejections": reasons,
+            **({"keep": {"tested": kept_tested, "passed": kept_passed, "seconds": keep_s}}
+               if keep is not None else {}),
             # the force-closure energy of the delivered hands (force_closure_energy; measured
             # whether the term is on or not), median
             "force_closure_median": float(np.median(sel["force_closure"])) if n_out else None,

@@ -284,3 +284,28 @@ def hold_test(
         seconds=time.perf_counter() - t0,
         params=hold_params(duration_s, max_displacement_m, friction),
     )
+
+
+class HoldFilter:
+    """The hold test as :func:`~cograsp.datagen.hand_grasps.synthesize_hand_grasps`'s ``keep``
+    (``hands.keep_held``): called with hands' vertices (k, V, 3), returns their ``held`` (k,)
+    and counts every hand it tested (``tested``, ``held``, ``seconds`` over all calls), so a
+    synthesis can go on until enough hands hold. The settings as :func:`hold_test`'s."""
+
+    def __init__(self, sim_object: SimObject, bones: np.ndarray, friction: float = LATERAL_FRICTION):
+        self.sim_object, self.bones, self.friction = sim_object, bones, friction
+        self.params = hold_params(friction=friction)
+        self.tested = self.held = 0
+        self.seconds = 0.0
+
+    def __call__(self, hand_vertices: np.ndarray) -> np.ndarray:
+        res = hold_test(self.sim_object, hand_vertices, self.bones, friction=self.friction)
+        self.tested += len(res.held)
+        self.held += int(res.held.sum())
+        self.seconds += res.seconds
+        return res.held
+
+    @property
+    def rate(self) -> float:
+        """Share of the tested hands that held (NaN before any)."""
+        return self.held / self.tested if self.tested else float("nan")

@@ -693,6 +693,50 @@ def test_batches_side_by_side_refuse_a_bad_count(model, builtin_records):
                                    np.random.default_rng(0), **{name: 0})
 
 
+def test_keep_tests_accepted_hands_lowest_energy_first_until_num_pass(model, builtin_records):
+    """``keep`` (the hold test of hands.keep_held): it sees only accepted hands, at most as many
+    as are still missing, lowest energy first; the hands it passes are the ones delivered, and
+    rounds go on until ``num`` pass. Here a stand-in fails every hand of its first call."""
+    rec = builtin_records["builtin/screwdriver-0"]
+    opts = dict(render_vertices=rec.vertices, render_faces=rec.faces, region_mask=rec.region_mask,
+                steps=40, batch=8, rounds=3)
+    calls, missing = [], []
+
+    def keep(v):
+        missing.append(3 - sum(int(c[1].sum()) for c in calls))
+        verdict = np.full(len(v), len(calls) > 0)
+        calls.append((v.copy(), verdict))
+        return verdict
+
+    hg = synthesize_hand_grasps(model, rec.volume_vertices, rec.volume_faces, 3,
+                                np.random.default_rng(3), keep=keep, **opts)
+    # the same draws without keep, every accepted hand of the three rounds delivered
+    ref = synthesize_hand_grasps(model, rec.volume_vertices, rec.volume_faces, 200,
+                                 np.random.default_rng(3), **opts)
+    assert hg.outcome == "ok" and hg.n_accepted == 3 and len(calls) >= 2
+    assert hg.stats["keep"]["tested"] == sum(len(c[0]) for c in calls) > 3
+    assert hg.stats["keep"]["passed"] == 3 and "3 of the" in hg.message
+    assert hg.stats["n_tried"] > 8  # the first round's passes were not enough: a second ran
+    assert all(0 < len(c[0]) <= m for c, m in zip(calls, missing, strict=True))
+    flat = ref.vertices.reshape(len(ref.vertices), -1)
+    for v, _ in calls:  # accepted hands (bit for bit the reference's), lowest energy first
+        rows = [int(np.flatnonzero((flat == h.reshape(-1)).all(axis=1))[0]) for h in v]
+        assert np.all(np.diff(ref.energy[rows]) >= 0)
+    passed = np.concatenate([v[ok] for v, ok in calls])
+    np.testing.assert_array_equal(np.sort(hg.vertices.reshape(3, -1), axis=0),
+                                  np.sort(passed.reshape(3, -1), axis=0))
+    # never enough: every accepted hand tested, a shortfall that says so
+    short = synthesize_hand_grasps(model, rec.volume_vertices, rec.volume_faces, 3,
+                                   np.random.default_rng(3), keep=lambda v: np.zeros(len(v), bool),
+                                   **{**opts, "rounds": 2})
+    assert short.outcome == "shortfall" and short.n_accepted == 0
+    assert short.stats["keep"]["tested"] == short.stats["n_accepted_total"] > 0
+    assert "only 0 of 3 hand grasps passed" in short.message and "passed the keep test" in short.message
+    with pytest.raises(ConfigError, match="keep returned shape"):
+        synthesize_hand_grasps(model, rec.volume_vertices, rec.volume_faces, 3, np.random.default_rng(3),
+                               keep=lambda v: np.ones(len(v) + 1, bool), **opts)
+
+
 def test_cloud_only_mode(model, builtin_records):
     rec = builtin_records["builtin/screwdriver-0"]
     pts, fid = trimesh.sample.sample_surface_even(rec.volume, 1024, seed=4)
@@ -904,6 +948,12 @@ def test_off_region_option_keeps_existing_hashes_and_marks_the_stages_that_read_
         assert config_hash(near, stage) == config_hash(rough, stage), name
         changes = name in ("hand-grasps", "select", "check-scenes")
         assert (config_hash(tested, stage) != config_hash(tested_rough, stage)) == changes, name
+    # hands.keep_held (in the digest) is marked too: since it synthesises until num hands hold,
+    # runs made when it only filtered the delivered hands are stale
+    held = build_config(preset="tiny", sets=["hands.keep_held=true"])
+    from cograsp.datagen.grasps import hands_fingerprint
+
+    assert "keep_held=until_num" in hands_fingerprint(held) and hands_fingerprint(near) is None
 
 
 @pytest.mark.slow

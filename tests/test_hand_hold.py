@@ -5,6 +5,7 @@ displacements, gravity along the object axes, a two-sided pinch that holds and t
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -161,17 +162,22 @@ def test_a_record_cube_pinched_holds():
     assert hold_test(SimObject.from_record(tiny_record()), v, labels).held.tolist() == [True]
 
 
-def test_keep_held_filters_every_per_hand_dataset(monkeypatch):
-    """hands.keep_held (the stage's hold_hands): the rows of every per-hand dataset that did
-    not hold go, shared datasets stay; the attributes count the hands tested."""
+def test_hold_hands_adds_held_and_the_filter_counts_every_hand_tested(monkeypatch):
+    """hands.hold_test (the stage's hold_hands): every hand kept, ``held`` added, the rate over
+    the hands tested; hands.keep_held (HoldFilter, the synthesiser's ``keep``): the verdicts
+    of each call, counted over all calls."""
     from cograsp.datagen import hand_hold
-    from cograsp.datagen.grasps import PER_HAND, hold_hands
+    from cograsp.datagen.grasps import hold_hands
 
-    n = 4
-    held = np.array([True, False, True, False])
-    fake = hand_hold.HoldResults(held=held, displacement_mm=np.zeros((n, 6)), seconds=0.0,
-                                 params=hand_hold.hold_params())
-    monkeypatch.setattr(hand_hold, "hold_test", lambda *a, **k: fake)
+    verdicts = iter([np.array([True, False, True, False]), np.array([False, True])])
+
+    def fake(sim_object, v, bones, friction=1.0):
+        held = next(verdicts)
+        assert len(held) == len(v) and friction == 2.0
+        return hand_hold.HoldResults(held=held, displacement_mm=np.zeros((len(v), 6)), seconds=0.5,
+                                     params=hand_hold.hold_params(friction=friction))
+
+    monkeypatch.setattr(hand_hold, "hold_test", fake)
 
     class Model:  # hand_bones reads the skinning weights and the template only
         import torch
@@ -179,16 +185,29 @@ def test_keep_held_filters_every_per_hand_dataset(monkeypatch):
         weights = torch.eye(3)[[0, 1, 2, 0]]
         v_template = torch.zeros(4, 3)
 
-    arrays = {k: np.arange(n * 2).reshape(n, 2) for k in PER_HAND if k != "held"}
-    arrays.update(faces=np.zeros((7, 3), np.int64), point_ids=np.arange(5))
-    out, attrs, _ = hold_hands(tiny_record(), Model(), arrays, keep_held=True)
-    for k in PER_HAND:
-        assert len(out[k]) == 2, k
-    assert out["held"].all() and np.array_equal(out["pose"], arrays["pose"][held])
-    assert len(out["faces"]) == 7 and len(out["point_ids"]) == 5
+    n = 4
+    arrays = {"pose": np.arange(n * 2).reshape(n, 2), "vertices": np.zeros((n, 4, 3)),
+              "faces": np.zeros((7, 3), np.int64)}
+    out, attrs, seconds = hold_hands(tiny_record(), Model(), arrays, friction=2.0)
+    assert out["held"].tolist() == [True, False, True, False] and len(out["pose"]) == n
+    assert len(out["faces"]) == 7 and seconds == 0.5
     assert attrs["n_tested"] == 4 and attrs["n_held"] == 2 and attrs["hold_rate"] == 0.5
-    out, attrs, _ = hold_hands(tiny_record(), Model(), arrays, keep_held=False)
-    assert out["held"].tolist() == held.tolist() and len(out["pose"]) == n
+    assert json.loads(attrs["hold_params"])["lateral_friction"] == 2.0
+    keep = hand_hold.HoldFilter(BOX, np.zeros(4, np.int64), friction=2.0)
+    assert np.isnan(keep.rate)
+    assert keep(np.zeros((2, 4, 3))).tolist() == [False, True]
+    assert (keep.tested, keep.held, keep.rate, keep.seconds) == (2, 1, 0.5, 0.5)
+    assert keep.params["lateral_friction"] == 2.0
+
+
+def test_the_filter_runs_the_real_test():
+    """HoldFilter around the primitive box: a pinch holds, the same hand 10 cm away does not."""
+    from cograsp.datagen.hand_hold import HoldFilter
+
+    v, labels = pinch(0.001)
+    keep = HoldFilter(BOX, labels)
+    assert keep(np.concatenate([v, v + np.array([0.1, 0.0, 0.0])])).tolist() == [True, False]
+    assert (keep.tested, keep.held) == (2, 1)
 
 
 @pytest.mark.slow
