@@ -145,8 +145,8 @@ class HandsConfig:
     object_in_hand_check: str = opt("samples", "how that depth is bounded: samples (object surface samples 2 mm "
                                     "apart; a thin rim between two can reach ~1 mm deeper) or dense (hands that "
                                     "pass are accepted only when a branch and bound over the object's triangles "
-                                    "proves no object point deeper than the limit; ~1.4x the synthesis time; "
-                                    "mesh source only)", choices=("samples", "dense"))
+                                    "proves no object point deeper than the limit; 1.4x the synthesis time at 80 "
+                                    "steps, 1.8-2.7x at 60; mesh source only)", choices=("samples", "dense"))
     betas_scale: float = opt(1.0, "hand shape variety: betas = scale x N(0, I) clipped to +-2 per hand "
                              "(0: every hand the model's mean shape)", low=0.0, high=10.0)
     min_contacts: int = opt(3, "acceptance: hand vertices within the contact distance of the surface", low=0)
@@ -167,7 +167,7 @@ class HandsConfig:
                                  "along +-x, +-y, +-z for 1 s each; held if the object's centre stays within 2 cm")
     keep_held: bool = opt(False, "deliver only hands that pass the hold test: it runs inside the synthesis on the "
                                  "accepted hands, lowest energy first, and rounds go on until num hold (fewer "
-                                 "within hands.rounds is a shortfall; about 1 in 3 accepted hands holds)")
+                                 "within hands.rounds is a shortfall; 1 in 2 to 13 accepted hands holds)")
     hold_friction: float = opt(1.0, "hold test: the hand's lateral friction (times the object's 1.0; human skin "
                                     "on most objects 0.5-1; DexGraspNet's validator uses 3.0)",
                                low=0.0, high=10.0, digest=False)

@@ -2243,6 +2243,8 @@ def synthesize_hand_grasps(
                 ((m.group_contacts[:, 0] == 0) | ~(m.group_contacts[:, 1:5] > 0).any(1)).sum()
             )
             reasons["facing"] += int((m.facing < MIN_FACING).sum())
+            if keep is not None:
+                n_accepted += int(ok.sum())
             if keep is not None and ok.any():  # the costly test, on as few hands as it takes
                 t3 = time.perf_counter()
                 cand = np.flatnonzero(ok)
@@ -2259,11 +2261,8 @@ def synthesize_hand_grasps(
                     start += len(rows)
                 kept_tested += start
                 kept_passed += int(passed.sum())
-                n_accepted += int(ok.sum())
                 ok = passed
                 keep_s += time.perf_counter() - t3
-            elif keep is not None:
-                n_accepted += int(ok.sum())
             idx = np.flatnonzero(ok)
             kept.append(
                 {
