@@ -102,6 +102,7 @@ import trimesh
 
 from cograsp.config import build_config
 from cograsp.datagen.hand_grasps import (
+    OBJECT_IN_HAND_CHECKS,
     OFF_REGION_MODES,
     hand_interior_radii,
     object_in_hand,
@@ -292,6 +293,15 @@ def number_list(parser: argparse.ArgumentParser, flag: str, text: str, valid, bo
     return values
 
 
+def name_list(parser: argparse.ArgumentParser, flag: str, text: str, choices) -> tuple[str, ...]:
+    """The comma-separated names of option ``flag`` (at least one, each one of ``choices``), or
+    the parser's error naming the flag, the choices and what was given."""
+    names = tuple(n for n in text.split(",") if n)
+    if not names or set(names) - set(choices):
+        parser.error(f"{flag}: any of {', '.join(choices)}, got {text!r}")
+    return names
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--num", type=int, default=20, help="hands to keep per object")
@@ -330,12 +340,8 @@ def main() -> None:
     thread_counts = [int(t) for t in number_list(parser, "--threads", args.threads,
                                                  lambda t: t >= 1 and t == int(t), "whole numbers >= 1")]
     fcs = number_list(parser, "--force-closure", args.force_closure, lambda w: w >= 0, ">= 0")
-    modes = tuple(m for m in args.off_region.split(",") if m)
-    if not modes or set(modes) - set(OFF_REGION_MODES):
-        parser.error(f"--off-region: any of {', '.join(OFF_REGION_MODES)}, got {args.off_region!r}")
-    checks = tuple(c for c in args.object_in_hand_check.split(",") if c)
-    if not checks or set(checks) - {"samples", "dense"}:
-        parser.error(f"--object-in-hand-check: any of samples, dense, got {args.object_in_hand_check!r}")
+    modes = name_list(parser, "--off-region", args.off_region, OFF_REGION_MODES)
+    checks = name_list(parser, "--object-in-hand-check", args.object_in_hand_check, OBJECT_IN_HAND_CHECKS)
     ycb_ids = "all" if args.ycb == "all" else tuple(i for i in args.ycb.split(",") if i)
     frictions = number_list(parser, "--hold-friction", args.hold_friction,
                             lambda f: 0 <= f <= MAX_FRICTION, f"in [0, {MAX_FRICTION:g}]")
@@ -377,6 +383,7 @@ def main() -> None:
                     + ([] if args.no_off else [(False, "near", 0.0, checks[0])]))
             first: dict[tuple, tuple] = {}  # per run: the first thread count's hands and hold columns
             for (prior, mode, fc, check), threads in ((r, t) for r in runs for t in thread_counts):
+                keep = HoldFilter(SimObject.from_record(rec), bones, frictions[0]) if args.keep_held else None
                 hg = synthesize_hand_grasps(
                     model,
                     rec.volume_vertices,
@@ -394,8 +401,7 @@ def main() -> None:
                     off_region=mode,
                     force_closure=fc,
                     threads=threads,
-                    keep=(keep := HoldFilter(SimObject.from_record(rec), bones, frictions[0])
-                          if args.keep_held else None),
+                    keep=keep,
                 )
                 s = hg.stats
                 work = s["optimise_s"] + s["measure_s"]

@@ -298,12 +298,8 @@ def hands_stage(ctx: UnitContext) -> Product:
     else:
         region, region_source = hands_region(rec, predicted["predicted"].astype(bool), cfg.region)
         steer = {"region_mask": region}
-    keep = None
-    if cfg.keep_held:  # the hold test inside the synthesis: rounds go on until num hands hold
-        from cograsp.datagen.hand_hold import HoldFilter, hand_bones
-        from cograsp.datagen.physics import SimObject
-
-        keep = HoldFilter(SimObject.from_record(rec), hand_bones(model), cfg.hold_friction)
+    # the hold test inside the synthesis: rounds go on until num hands hold
+    keep = hold_filter(rec, model, cfg.hold_friction) if cfg.keep_held else None
     hands = hand_grasps_for(rec, cfg, cfg.num, ctx.rng(), model=model, **steer, **cloud, keep=keep)
     if region is not None and not hands.region_used:  # hands.prior off: no region steered them
         region_source = "none"
@@ -329,12 +325,11 @@ def hands_stage(ctx: UnitContext) -> Product:
     stats = {"timings": hands.stats}
     if keep is not None:  # every delivered hand held; the rate over every hand tested
         arrays["held"] = np.ones(len(arrays["vertices"]), bool)
-        attrs.update({"hold_rate": keep.rate, "n_tested": int(keep.tested), "n_held": int(keep.held),
-                      "hold_params": json.dumps(keep.params, default=float)})
+        attrs.update(hold_attrs(keep))
         stats["hold_s"] = keep.seconds
     elif cfg.hold_test:
-        arrays, hold_attrs, stats["hold_s"] = hold_hands(rec, model, arrays, friction=cfg.hold_friction)
-        attrs.update(hold_attrs)
+        arrays, tested, stats["hold_s"] = hold_hands(rec, model, arrays, friction=cfg.hold_friction)
+        attrs.update(tested)
     return Product(arrays, attrs, stats)
 
 
@@ -343,19 +338,30 @@ def hands_reads(cfg) -> tuple[str, ...]:
     return ("object", "region", "completion") if cfg.hands.source == "complete" else ("object", "region")
 
 
-def hold_hands(rec: ObjectRecord, model, arrays: dict, friction: float = 1.0):
-    """The hold test (:func:`cograsp.datagen.hand_hold.hold_test`) of the hands in ``arrays``
-    (hands.h5 datasets) around object ``rec`` (``hands.hold_test``): returns the arrays with
-    ``held`` added, the hold attributes (hold_rate and counts over the hands tested, the test's
-    settings as JSON) and the test's seconds."""
-    from cograsp.datagen.hand_hold import hand_bones, hold_test
+def hold_filter(rec: ObjectRecord, model, friction: float = 1.0):
+    """The hold test (:func:`cograsp.datagen.hand_hold.hold_test`) around object ``rec`` for
+    hands of ``model``, as a :class:`~cograsp.datagen.hand_hold.HoldFilter` (it counts every
+    hand it tests)."""
+    from cograsp.datagen.hand_hold import HoldFilter, hand_bones
     from cograsp.datagen.physics import SimObject
 
-    hold = hold_test(SimObject.from_record(rec), arrays["vertices"], hand_bones(model), friction=friction)
-    arrays = {**arrays, "held": hold.held.astype(bool)}
-    attrs = {"hold_rate": hold.rate, "n_tested": int(len(hold.held)),
-             "n_held": int(hold.held.sum()), "hold_params": json.dumps(hold.params, default=float)}
-    return arrays, attrs, hold.seconds
+    return HoldFilter(SimObject.from_record(rec), hand_bones(model), friction)
+
+
+def hold_attrs(keep) -> dict:
+    """hands.h5's hold attributes from a HoldFilter: the rate and counts over every hand it
+    tested, and the test's settings as JSON."""
+    return {"hold_rate": keep.rate, "n_tested": int(keep.tested), "n_held": int(keep.held),
+            "hold_params": json.dumps(keep.params, default=float)}
+
+
+def hold_hands(rec: ObjectRecord, model, arrays: dict, friction: float = 1.0):
+    """The hold test of the hands in ``arrays`` (hands.h5 datasets) around object ``rec``
+    (``hands.hold_test``): returns the arrays with ``held`` added, the hold attributes
+    (:func:`hold_attrs`) and the test's seconds."""
+    keep = hold_filter(rec, model, friction)
+    held = keep(arrays["vertices"])
+    return {**arrays, "held": np.asarray(held, bool)}, hold_attrs(keep), keep.seconds
 
 
 def region_fingerprint(cfg) -> str:

@@ -2181,7 +2181,8 @@ def synthesize_hand_grasps(
     palm_ids = model.faces[model.palm_faces].reshape(-1).cpu().numpy()
 
     kept: list[dict[str, np.ndarray]] = []
-    n_accepted = n_tried = n_passed = 0  # n_passed: accepted hands that also passed keep
+    n_accepted = n_tried = 0
+    n_passed = 0  # accepted hands that also passed keep (all accepted hands without it)
     reasons = {
         "penetration": 0,
         "inside": 0,
@@ -2190,7 +2191,7 @@ def synthesize_hand_grasps(
         "facing": 0,
         "object_in_hand": 0,
     }
-    kept_tested = kept_passed = 0
+    kept_tested = 0
     keep_s = 0.0
     opt_s = meas_s = 0.0
     torch_threads = torch.get_num_threads()
@@ -2243,8 +2244,7 @@ def synthesize_hand_grasps(
                 ((m.group_contacts[:, 0] == 0) | ~(m.group_contacts[:, 1:5] > 0).any(1)).sum()
             )
             reasons["facing"] += int((m.facing < MIN_FACING).sum())
-            if keep is not None:
-                n_accepted += int(ok.sum())
+            n_accepted += int(ok.sum())
             if keep is not None and ok.any():  # the costly test, on as few hands as it takes
                 t3 = time.perf_counter()
                 cand = np.flatnonzero(ok)
@@ -2260,7 +2260,6 @@ def synthesize_hand_grasps(
                     passed[rows] = verdict
                     start += len(rows)
                 kept_tested += start
-                kept_passed += int(passed.sum())
                 ok = passed
                 keep_s += time.perf_counter() - t3
             idx = np.flatnonzero(ok)
@@ -2276,8 +2275,6 @@ def synthesize_hand_grasps(
             )
             n_tried += batch
             n_passed += len(idx)
-            if keep is None:
-                n_accepted = n_passed
             if n_passed >= num:
                 break
     finally:
@@ -2298,7 +2295,7 @@ def synthesize_hand_grasps(
     )
     outcome = "ok" if n_out >= num else "shortfall"
     rate = n_accepted / max(n_tried, 1)
-    kept_text = (f"; {kept_passed} of the {kept_tested} accepted hands tested passed the keep test"
+    kept_text = (f"; {n_passed} of the {kept_tested} accepted hands tested passed the keep test"
                  if keep is not None else "")
     if outcome == "ok":
         message = (
@@ -2323,7 +2320,7 @@ def synthesize_hand_grasps(
             "n_tried": n_tried,
             "n_accepted_total": n_accepted,
             "rejections": reasons,
-            **({"keep": {"tested": kept_tested, "passed": kept_passed, "seconds": keep_s}}
+            **({"keep": {"tested": kept_tested, "passed": n_passed, "seconds": keep_s}}
                if keep is not None else {}),
             # the force-closure energy of the delivered hands (force_closure_energy; measured
             # whether the term is on or not), median
